@@ -1,9 +1,12 @@
 """Benchmark ``prepare_dataset``: clips/s for dis and raft-small with 1 and 2 workers, against bare estimator calls.
 
 Prints, per estimator: the bare estimator rate (the same clips' f_{0->i} computed in one process, one
-thread, no I/O), the pipeline rate with 1 and 2 workers (reading HDF5, resizing, flow, filter, encode,
-write), the ratio pipeline(1 worker) / bare (target >= 0.85) and 2 workers / 1 worker (target >= 1.7).
-raft-small uses random weights here: its speed does not depend on the weights' values.
+torch and one OpenCV thread as in a prepare worker, no I/O), the pipeline rate with 1 and 2 workers
+(hashing inputs, reading HDF5, resizing, flow, filter, encode, write, content hash), the ratio
+pipeline(1 worker) / bare (target >= 0.85) and 2 workers / 1 worker (target >= 1.7). With 1 worker,
+prepare's helper thread reads the next episode and hashes written rows beside the estimator (see
+docs/data.md), so "1 worker" is one estimator thread, not one core: the 2 / 1 ratio keeps that
+honest. raft-small uses random weights here: its speed does not depend on the weights' values.
 
     .venv/bin/python benchmarks/bench_prepare.py            # 8 episodes, 64x64 (the reported numbers)
     .venv/bin/python benchmarks/bench_prepare.py --quick    # tiny sizes: checks that it runs

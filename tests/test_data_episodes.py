@@ -137,3 +137,71 @@ def test_jpeg_frames_are_decoded(tmp_path):
         f["observations/images/cam_high"][2] = np.frombuffer(b"not a jpeg", np.uint8)
     with pytest.raises(DataError, match=r"rdt.hdf5: camera 'cam_high': frame 2 is not a decodable"):
         read_episode(path)
+
+
+@pytest.mark.parametrize("layout", ["ours", "plain", "shuffle", "one-chunk"])
+def test_read_frames_reads_only_the_steps_asked_for(tmp_path, layout):
+    """read_frames == read_episode's frames at those steps, whatever the chunking and filters."""
+    from cogrobot.data.episodes import read_frames
+
+    ep = synthetic_episode(steps=12, size=16, cameras=("top", "wrist"))
+    path = tmp_path / "ep.hdf5"
+    if layout == "ours":  # one gzip chunk per frame: inflated directly
+        write_episode(path, ep)
+    else:
+        write_episode(path, ep, compression=0)
+        opts = {"plain": {"chunks": (1, 16, 16, 3)}, "shuffle": {"chunks": (1, 16, 16, 3), "shuffle": True}}
+        with h5py.File(path, "a") as f:  # rewrite the first camera with another layout
+            del f["observations/images/top"]
+            f.create_dataset("observations/images/top", data=ep.images["top"], **opts.get(layout, {}))
+    seen = []
+    frames, meta = read_frames(path, None, lambda n: seen.append(n) or np.array([0, 2, 3, 11]))
+    assert seen == [12] and list(meta.images) == ["top"] and len(meta) == 12
+    np.testing.assert_array_equal(frames, ep.images["top"][[0, 2, 3, 11]])
+    np.testing.assert_array_equal(meta.action, ep.action)
+    assert meta.instruction == ep.instruction
+    wrist, _ = read_frames(path, "wrist", lambda n: np.arange(0, n, 5))
+    np.testing.assert_array_equal(wrist, ep.images["wrist"][[0, 5, 10]])
+
+
+def test_read_frames_validates_like_read_episode(tmp_path):
+    from cogrobot.data.episodes import read_frames
+
+    def some(n):
+        return np.array([0, 1])
+
+    path = _bad(tmp_path, _edit(lambda f: f["action"].__setitem__((3, 2), np.nan)))
+    with pytest.raises(DataError, match=r"bad.hdf5: action has NaN or infinite values"):
+        read_frames(path, None, some)
+    with pytest.raises(DataError, match=r"unknown camera 'front'; valid cameras: top"):
+        read_frames(path, "front", some)
+
+    def shorten(f):
+        a = f["action"][()]
+        del f["action"]
+        f.create_dataset("action", data=a[:5])
+
+    path = _bad(tmp_path, _edit(shorten))
+    with pytest.raises(DataError, match=r"bad.hdf5: (qpos has 8 steps but action has 5|camera 'top' has 8 frames)"):
+        read_frames(path, None, some)
+    path = _bad(tmp_path, lambda p: p.write_bytes(p.read_bytes()[: p.stat().st_size // 2]))
+    with pytest.raises(DataError, match=r"bad.hdf5.*(truncated|corrupt)"):
+        read_frames(path, None, some)
+
+
+def test_read_frames_decodes_only_the_jpeg_frames_asked_for(tmp_path):
+    import cv2
+
+    from cogrobot.data.episodes import read_frames
+
+    path = tmp_path / "rdt.hdf5"
+    with h5py.File(path, "w") as f:
+        d = f.create_dataset("observations/images/cam_high", (4,), dtype=h5py.vlen_dtype(np.uint8))
+        for t in range(4):
+            img = np.full((16, 16, 3), 60 * t, np.uint8)
+            d[t] = np.frombuffer(cv2.imencode(".png", img)[1], np.uint8)
+        d[1] = np.frombuffer(b"broken, but never asked for", np.uint8)
+        f.create_dataset("observations/qpos", data=np.zeros((4, 14)))
+        f.create_dataset("action", data=np.zeros((4, 14)))
+    frames, ep = read_frames(path, None, lambda n: np.array([0, 2, 3]))
+    assert frames.shape == (3, 16, 16, 3) and [int(x[0, 0, 0]) for x in frames] == [0, 120, 180] and len(ep) == 4

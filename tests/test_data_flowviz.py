@@ -66,3 +66,16 @@ def test_torch_path_matches_numpy_and_batches():
     assert torch.allclose(back2, t, atol=1e-3)
     u8 = flow_to_video(flow[0], MAX)
     np.testing.assert_allclose(u8[1:] / 255.0, ((video[0, 1:].movedim(1, -1) + 1) / 2).numpy(), atol=1 / 255)
+
+
+def test_encode_into_rows_from_int16_matches_float_encoding():
+    """What prepare's stage 2 does: int16 flow in 1/32 px, encoded straight into a preallocated row."""
+    from cogrobot.data.flowviz import encode_flow_video
+
+    rng = np.random.default_rng(2)
+    q = np.rint(rng.uniform(-MAX, MAX, (3, 8, 8, 2)) * 32).astype(np.int16)
+    out = np.zeros((4, 8, 8, 3), np.uint8)
+    encode_flow_video(q, MAX, 0.5, out=out, unit=1 / 32)
+    np.testing.assert_array_equal(out, flow_to_video(q / 32, MAX))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        encode_flow_video(q, MAX, 0.5, out=np.zeros((8, 8, 4, 3), np.uint8).transpose(2, 0, 1, 3))

@@ -25,6 +25,15 @@ def clip_indices(start: int, num_frames: int, interval: int) -> np.ndarray:
     return start + interval * np.arange(num_frames)
 
 
+def clip_steps(starts, num_frames: int, interval: int) -> np.ndarray:
+    """Sorted episode steps that at least one of the clips starting at ``starts`` uses.
+
+    With an interval above 1 and a stride that is a multiple of it, most steps are in no clip: prepare
+    reads and resizes only these.
+    """
+    return np.unique(np.add.outer(np.asarray(starts, dtype=np.int64), interval * np.arange(num_frames)))
+
+
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
     """(T, H, W, 3) uint8 -> (T, size, size, 3) uint8: centre-crop to a square, then area-resize."""
     import cv2
@@ -54,7 +63,8 @@ def split_episodes(names: list[str], val_fraction: float, seed: int) -> dict[str
 def flow_magnitude(flow: np.ndarray) -> np.ndarray:
     """(..., 2) flow -> (...) float32 |flow| in pixels."""
     f = flow.astype(np.float32, copy=False)
-    return np.hypot(f[..., 0], f[..., 1])
+    u, v = f[..., 0], f[..., 1]
+    return np.sqrt(u * u + v * v)  # several times faster than np.hypot; flows in pixels cannot overflow
 
 
 def motion_of(flow: np.ndarray | None = None, magnitude: np.ndarray | None = None) -> float:

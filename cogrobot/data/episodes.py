@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import json
 import os
+import zlib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -62,43 +64,33 @@ def _attr(value):
     return value
 
 
-def read_episode(path: str | os.PathLike, camera: str | None = None) -> Episode:
-    """Read and validate one episode file; ``camera`` keeps only that camera (unknown names are listed).
-
-    Frames stored as one JPEG/PNG per frame (as RDT's and ACT's compressed files do) are decoded.
-
-    Raises :class:`DataError` naming the file for a missing, truncated or corrupt file, a missing key,
-    frames and actions of different lengths, or NaN/inf values.
-    """
+def _open(path: Path):
     import h5py
 
-    from cogrobot.data.importers import decode_frames
-
-    path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: episode file not found")
     try:
-        f = h5py.File(path, "r")
+        return h5py.File(path, "r")
     except OSError as exc:
         raise DataError(f"{path}: not a readable HDF5 file (truncated or corrupt): {_short(exc)}") from None
-    with f:
-        for key in ("observations/qpos", "action", "observations/images"):
-            if key not in f:
-                raise DataError(f"{path}: missing key '{key}' (expected the ALOHA/ACT layout)")
-        cams = list(f["observations/images"])
-        if camera is not None and camera not in cams:
-            raise DataError(f"{path}: unknown camera '{camera}'; valid cameras: {', '.join(sorted(cams)) or '(none)'}")
-        try:
-            images = {
-                c: decode_frames(f[f"observations/images/{c}"], f"{path}: camera '{c}'")
-                for c in ([camera] if camera else cams)
-            }
-            qpos = np.asarray(f["observations/qpos"][()], dtype=np.float32)
-            action = np.asarray(f["action"][()], dtype=np.float32)
-        except (OSError, KeyError, ValueError) as exc:
-            raise DataError(f"{path}: corrupt data: {_short(exc)}") from None
-        attrs = {k: _attr(v) for k, v in f.attrs.items()}
-    episode = Episode(
+
+
+def _check_layout(f, path: Path, camera: str | None) -> list[str]:
+    """The cameras to read (``camera`` alone, or all) after checking the ALOHA/ACT keys."""
+    for key in ("observations/qpos", "action", "observations/images"):
+        if key not in f:
+            raise DataError(f"{path}: missing key '{key}' (expected the ALOHA/ACT layout)")
+    cams = list(f["observations/images"])
+    if camera is not None and camera not in cams:
+        raise DataError(f"{path}: unknown camera '{camera}'; valid cameras: {', '.join(sorted(cams)) or '(none)'}")
+    return [camera] if camera else cams
+
+
+def _episode(path: Path, f, images: dict) -> Episode:
+    qpos = np.asarray(f["observations/qpos"][()], dtype=np.float32)
+    action = np.asarray(f["action"][()], dtype=np.float32)
+    attrs = {k: _attr(v) for k, v in f.attrs.items()}
+    return Episode(
         images=images,
         qpos=qpos,
         action=action,
@@ -107,8 +99,64 @@ def read_episode(path: str | os.PathLike, camera: str | None = None) -> Episode:
         fps=float(attrs.pop("fps", 30.0)),
         attrs=attrs,
     )
+
+
+def read_episode(path: str | os.PathLike, camera: str | None = None) -> Episode:
+    """Read and validate one episode file; ``camera`` keeps only that camera (unknown names are listed).
+
+    Frames stored as one JPEG/PNG per frame (as RDT's and ACT's compressed files do) are decoded.
+
+    Raises :class:`DataError` naming the file for a missing, truncated or corrupt file, a missing key,
+    frames and actions of different lengths, or NaN/inf values.
+    """
+    from cogrobot.data.importers import decode_frames
+
+    path = Path(path)
+    with _open(path) as f:
+        cams = _check_layout(f, path, camera)
+        try:
+            images = {c: decode_frames(f[f"observations/images/{c}"], f"{path}: camera '{c}'") for c in cams}
+            episode = _episode(path, f, images)
+        except (OSError, KeyError, ValueError) as exc:
+            raise DataError(f"{path}: corrupt data: {_short(exc)}") from None
     episode.validate(str(path))
     return episode
+
+
+def read_frames(
+    path: str | os.PathLike, camera: str | None, steps: Callable[[int], np.ndarray]
+) -> tuple[np.ndarray, Episode]:
+    """One camera's frames at some steps only, validated like :func:`read_episode`.
+
+    ``camera`` None picks the file's first camera. ``steps(length)`` gets the episode's length and
+    returns the sorted episode steps to load (it may raise DataError, e.g. for a too short episode);
+    only those frames are decompressed or decoded. Returns the (len(steps), H, W, 3) uint8 frames and
+    the episode with its qpos, action and attributes (its images are a zero-stride stand-in of the
+    camera's full shape: read them with :func:`read_episode`).
+    """
+    from cogrobot.data.importers import decode_frames
+
+    path = Path(path)
+    with _open(path) as f:
+        cams = _check_layout(f, path, camera)
+        if not cams:
+            raise DataError(f"{path}: no camera images")
+        cam = cams[0]
+        try:
+            data = f[f"observations/images/{cam}"]
+            episode = _episode(path, f, {})
+            wanted = np.asarray(steps(len(episode.action)), dtype=np.int64)
+            length = len(data)
+            if length != len(episode.action) or (wanted.size and not 0 <= wanted[0] <= wanted[-1] < length):
+                frames = np.zeros((0, 1, 1, 3), np.uint8)  # validate() below names the length mismatch
+            else:
+                frames = decode_frames(data, f"{path}: camera '{cam}'", wanted)
+        except (OSError, KeyError, ValueError, zlib.error) as exc:
+            raise DataError(f"{path}: corrupt data: {_short(exc)}") from None
+    shape = (length, *(frames.shape[1:] if len(frames) else (1, 1, 3)))
+    episode.images = {cam: np.broadcast_to(np.zeros((), np.uint8), shape)}
+    episode.validate(str(path))
+    return frames, episode
 
 
 def episode_length(path: str | os.PathLike) -> int:

@@ -102,27 +102,51 @@ _LUT = np.stack(
 ).astype(np.float32)
 
 
+#: 255 * (1 - wheel colour) per channel, on the table's grid: what full saturation takes off white.
+_FADE = [np.ascontiguousarray(255 * (1 - _LUT[:, c])) for c in range(3)]
+
+
 def flow_to_video(flow: np.ndarray, max_mag: float, gamma: float = DEFAULT_GAMMA) -> np.ndarray:
     """(N, H, W, 2) float flows f_{0->i} -> (N + 1, H, W, 3) uint8 flow video with a white frame first.
 
-    The colours of :func:`flow_to_rgb` (within one uint8 level), computed in numpy from a fine table
-    of the wheel: fast, and free of torch's thread contention on a busy CPU.
+    The colours of :func:`flow_to_rgb` (within one uint8 level), computed in numpy and OpenCV from a
+    fine table of the wheel: fast, and free of torch's thread contention on a busy CPU.
     """
-    flow = np.asarray(flow, dtype=np.float32)
-    u, v = flow[..., 0], flow[..., 1]
-    sat = np.sqrt(u * u + v * v)
-    sat *= 1.0 / max(float(max_mag), 1e-8)
-    np.clip(sat, 0, 1, out=sat)
-    if gamma != 1:
-        sat **= gamma
-    pos = np.arctan2(-v, -u)
-    pos *= NCOLS * _LUT_STEPS / (2 * np.pi)
-    pos += NCOLS * _LUT_STEPS / 2
-    wheel = _LUT[np.rint(pos).astype(np.int32)]  # (N, H, W, 3)
+    flow = np.asarray(flow)
     out = np.empty((flow.shape[0] + 1, *flow.shape[1:3], 3), dtype=np.uint8)
-    out[0] = 255
-    out[1:] = np.rint(255 - (255 * sat)[..., None] * (1 - wheel))
+    encode_flow_video(flow, max_mag, gamma, out=out)
     return out
+
+
+def encode_flow_video(flow: np.ndarray, max_mag: float, gamma: float, out: np.ndarray, unit: float = 1.0) -> None:
+    """:func:`flow_to_video` of (N, H, W, 2) ``flow`` in ``unit`` pixels (e.g. int16 in 1/32 px) into ``out``.
+
+    ``out`` is a C-contiguous (N + 1, H, W, 3) uint8 array (a row of a memory-mapped split, say); one
+    pass per channel, no (N, H, W, 3) float temporaries.
+    """
+    import cv2
+
+    n, h, w, _ = flow.shape
+    u = flow[..., 0].astype(np.float32).reshape(n * h, w)  # contiguous copies, as OpenCV wants them
+    v = flow[..., 1].astype(np.float32).reshape(n * h, w)
+    sat, angle = cv2.cartToPolar(u, v)  # angle of (u, v) in [0, 2 pi) = atan2(-v, -u) + pi: the wheel position
+    index = cv2.multiply(angle, NCOLS * _LUT_STEPS / (2 * math.pi), dtype=cv2.CV_32S).astype(np.intp)  # rounded
+    sat *= unit / max(float(max_mag), 1e-8)
+    np.minimum(sat, 1, out=sat)
+    if gamma == 0.5:
+        np.sqrt(sat, out=sat)
+    elif gamma != 1:
+        np.power(sat, gamma, out=sat)
+    if not out.flags.c_contiguous:
+        raise ValueError("encode_flow_video needs a C-contiguous out array")
+    out[0] = 255
+    rows = out[1:].reshape(n * h, w, 3)  # a view, since out is contiguous
+    fade = np.empty_like(sat)
+    for c in range(3):
+        np.take(_FADE[c], index, out=fade, mode="clip")  # intp indices, "clip": no conversion, no buffering
+        fade *= sat
+        np.subtract(255.5, fade, out=fade)  # 255 - sat * (255 - colour), + 0.5 so the cast below rounds
+        rows[..., c] = fade
 
 
 def video_to_flow(video, max_mag: float | torch.Tensor, gamma: float = DEFAULT_GAMMA):

@@ -18,6 +18,7 @@ import json
 import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -27,10 +28,19 @@ from cogrobot.data import store
 from cogrobot.data.clips import split_episodes
 from cogrobot.data.config import DataConfig
 from cogrobot.data.episodes import list_episodes
-from cogrobot.data.workers import Workers, allocate, check_estimator, flow_task, shard_done, write_task
+from cogrobot.data.workers import (
+    ROW_ARRAYS,
+    Workers,
+    allocate,
+    check_estimator,
+    flow_task,
+    shard_done,
+    write_task,
+)
 from cogrobot.io import write_json
 
-SHARD_VERSION = 4
+#: In every shard's name: a change of the shard layout (v5: only the clips' steps) never reuses old shards.
+SHARD_VERSION = 5
 
 
 def _flow_spec(flow) -> dict:
@@ -54,6 +64,14 @@ def _file_hash(path: Path) -> str:
         return store.hash_files([path])
     except OSError as exc:
         raise DataError(f"{path}: cannot read episode file: {exc}") from None
+
+
+def _file_hashes(paths: list[Path], threads: int) -> list[str]:
+    """sha256 of each episode file, in ``threads`` threads (one per worker: hashlib releases the GIL)."""
+    if threads <= 1:
+        return [_file_hash(p) for p in paths]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(_file_hash, paths))
 
 
 def _remove_leftovers(out: Path) -> None:
@@ -159,6 +177,26 @@ def _write_index(staging: Path, parts: dict, written: list[dict], instr_ids: dic
             np.save(staging / split / f"{k}.npy", np.asarray(v, dtype=dtype))
 
 
+def _content_hash(staging: Path, parts: dict, written: list[dict]) -> str:
+    """sha256 over every split array: the per-episode row digests of the big ones, the bytes of the small ones.
+
+    The stage-2 workers digest the rows they write, so the big arrays are never read back; the result
+    depends only on the data (not on the number of workers or on reused shards).
+    """
+    h, digests = hashlib.sha256(), iter(written)
+    for split, ps in parts.items():
+        rows = [next(digests)["digests"] for _ in ps]
+        for name in store.ARRAYS:
+            path = staging / split / f"{name}.npy"
+            h.update(f"{split}/{name}:{len(rows)}:".encode())
+            if name in ROW_ARRAYS:
+                for d in rows:
+                    h.update(bytes.fromhex(d[name]))
+            else:
+                h.update(path.read_bytes())
+    return h.hexdigest()
+
+
 def _publish(out: Path, staging: Path, manifest: dict) -> None:
     """Swap the staged splits in and write the manifest last."""
     (out / "manifest.json").unlink(missing_ok=True)  # from here the folder is "not prepared" until the new one lands
@@ -183,7 +221,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
     paths, names = _names(episodes)
     spec = _flow_spec(flow)
     params = {"data": cfg.model_dump(mode="json", exclude={"workers", "strict"}), "flow": spec}
-    inputs = {n: _file_hash(p) for n, p in zip(names, paths)}
+    inputs = dict(zip(names, _file_hashes(paths, cfg.workers)))
     params_hash, inputs_hash = _digest(params), _digest(inputs)
     if (out / "manifest.json").is_file():
         manifest = store.read_manifest(out)
@@ -230,7 +268,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
         written = workers.map(write_task, write_tasks, "write", progress)
     instructions = sorted({p["instruction"] for ps in parts.values() for p in ps})
     _write_index(staging, parts, written, {t: i for i, t in enumerate(instructions)})
-    content_hash = store.hash_files(sorted(staging.glob("*/*.npy")))
+    content_hash = _content_hash(staging, parts, written)
     summary = {
         "out": str(out),
         "episodes": len(names),
