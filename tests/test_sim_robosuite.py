@@ -1,4 +1,4 @@
-"""The robosuite simulator: seeded resets, upright frames, absolute joint-position control, the lift expert."""
+"""The robosuite simulator: seeded resets, upright frames, absolute joint-position control, the scripted experts."""
 
 from __future__ import annotations
 
@@ -91,7 +91,35 @@ def test_bad_robot_lists_valid_ones():
         RobosuiteSim({"task": "one-arm-lift"})
 
 
-def test_task_without_expert_says_which_tasks_have_one():
+def _expert_rollouts(task: str, seeds) -> list:
+    s = RobosuiteSim({"task": task, "render": False})
+    try:
+        return [run_expert(s, seed) for seed in seeds]
+    finally:
+        s.close()
+
+
+@pytest.mark.parametrize("task", ["two-arm-handover", "two-arm-transport"])
+def test_handover_and_transport_experts_succeed(task):
+    (roll,) = _expert_rollouts(task, [0])
+    assert roll.success, roll.reason
+    ep = roll.episode
+    ep.validate()
+    assert ep.action.shape == (roll.steps, 16) and roll.steps < 400  # within the default horizon
+    assert ep.attrs["task"] == task
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["two-arm-handover", "two-arm-transport"])
+def test_handover_and_transport_experts_succeed_on_most_seeds(task):
+    rolls = _expert_rollouts(task, range(1, 9))
+    assert sum(r.success for r in rolls) >= 7, [(r.seed, r.reason) for r in rolls if not r.success]
+
+
+def test_task_without_expert_says_which_tasks_have_one(monkeypatch):
+    from cogrobot.sim import robosuite_experts
+
+    monkeypatch.delitem(robosuite_experts.EXPERTS, "two-arm-transport")
     s = RobosuiteSim({"task": "two-arm-transport", "render": False, "horizon": 5})
     try:
         obs = s.reset(0)
