@@ -281,9 +281,10 @@ plugins:
       default: 0.012
       description: Last beta of the linear schedules.
     prediction_type:
-      type: Literal['epsilon', 'v_prediction']
+      type: Literal['epsilon', 'v_prediction', 'sample']
       default: epsilon
-      description: 'Training target: the added noise (epsilon) or the velocity v (CogVideoX).'
+      description: 'Training target: the added noise (epsilon), the velocity v (CogVideoX) or the clean
+        latent (sample).'
     snr_shift_scale:
       type: float
       default: 1.0

@@ -73,6 +73,38 @@ def _link(target: Path, link: Path) -> None:
     os.replace(tmp, link)
 
 
+#: Training settings that do not change what a training learns (kept out of stage keys).
+_BOOKKEEPING = ("progress", "log_every", "checkpoint_every", "keep_last", "num_workers", "cache_latents", "per_task")
+
+
+def _train_fingerprint(task: str, config) -> str:
+    """The training settings ``task`` really uses: ``train`` with its ``per_task`` entry applied."""
+    import hashlib
+    import json
+
+    data = config.train.for_task(task).model_dump(mode="json")
+    data = {k: v for k, v in data.items() if k not in _BOOKKEEPING}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _autoencoder_fingerprint(config) -> str:
+    """The autoencoder's inputs: its training settings and the generator fields it is built from.
+
+    The diffusion fields (schedule, prediction type, ...) and the denoiser's size fields do not
+    change the autoencoder, so changing them reuses the trained one.
+    """
+    import hashlib
+    import json
+
+    from cogrobot.models.latent_diffusion import DiffusionConfig
+
+    denoiser_only = set(DiffusionConfig.model_fields) | {"hidden_size", "depth", "heads", "mlp_ratio", "patch_size"}
+    gen = config.generator
+    params = {k: v for k, v in (gen.params or {}).items() if k not in denoiser_only} if gen is not None else {}
+    text = json.dumps({"type": gen.type if gen else None, "params": params}, sort_keys=True, default=str)
+    return hashlib.sha256(f"{text}|{_train_fingerprint('autoencoder', config)}".encode()).hexdigest()[:16]
+
+
 def _attach(ctx, run_dir: Path, *tasks: str) -> None:
     """Link the trained models of shared upstream stages into ``run_dir/train/`` (reused or fresh)."""
     for task in tasks:
@@ -247,21 +279,28 @@ def video_stages():
         ),
         shared("prepare", stage_prepare, ("data", "flow"), ("episodes",), _has_episodes),
         shared(
-            "autoencoder", stage_autoencoder, ("generator", "train", "seed"), ("prepare",), _has_trainable_autoencoder
+            "autoencoder",
+            stage_autoencoder,
+            ("seed",),
+            ("prepare",),
+            _has_trainable_autoencoder,
+            fingerprint=_autoencoder_fingerprint,
         ),
         shared(
             "text-to-flow",
             stage_text_to_flow,
-            ("generator", "text_encoder", "train", "seed"),
+            ("generator", "text_encoder", "seed"),
             ("prepare", "autoencoder"),
             _uses_flow,
+            fingerprint=lambda config: _train_fingerprint("text-to-flow", config),
         ),
         Stage(
             "video",
             stage_video,
-            reads=("generator", "text_encoder", "conditioner", "train", "seed"),
+            reads=("generator", "text_encoder", "conditioner", "seed"),
             after=("prepare", "autoencoder", "text-to-flow"),
             enabled=_trains_video,
+            fingerprint=lambda config: _train_fingerprint("flow-to-video" if _uses_flow(config) else "sft", config),
         ),
         Stage("evaluate", stage_evaluate, reads=("sampling", "eval"), after=("video",), enabled=_trains_video),
         Stage("report", stage_report, reads=(), after=("evaluate",), enabled=_trains_video),

@@ -189,3 +189,53 @@ def test_train_cli_runs_one_task(tmp_path, data, run):
     assert res.exit_code == 0, res.output
     assert json.loads(res.output[res.output.index("{") :])["steps"] == 1
     assert load_config(BARE).train.steps == 2000  # --steps changed this run only
+
+
+@pytest.mark.parametrize("task", ["text-to-flow", "flow-to-video"])
+def test_cached_latents_train_the_same_as_encoding_every_batch(tmp_path, run, data, task):
+    """Pre-encoded latents (shared beside the autoencoder) give the losses of per-batch encoding."""
+    import shutil
+
+    from cogrobot.train.latents import describe
+    from cogrobot.train.tasks import latent_cache_root
+
+    curves = {}
+    for cached in (False, True):
+        run_dir = tmp_path / f"cached-{cached}"
+        (run_dir / "train").mkdir(parents=True)
+        shutil.copytree(
+            run / "train" / "autoencoder", run_dir / "train" / "autoencoder", ignore=shutil.ignore_patterns("latents")
+        )
+        train(task, config(f"train.cache_latents={str(cached).lower()}"), run_dir, data, log=lambda s: None)
+        curves[cached] = losses(run_dir / "train" / task)
+    assert curves[True] == pytest.approx(curves[False], rel=1e-4)
+    folders = list(latent_cache_root(run_dir).iterdir())
+    assert len(folders) == 1 and folders[0].parent.parent == run_dir / "train" / "autoencoder"
+    meta = describe(folders[0])
+    assert meta["clips"] == len(open_split(data, "train")["start"]) and "first_frame" in meta["kinds"]
+    assert not list(latent_cache_root(tmp_path / "cached-False").glob("*"))  # off means off
+
+
+def test_latent_cache_is_reused_and_keyed_by_the_autoencoder(tmp_path, run, data):
+    from cogrobot.data.dataset import PreparedDataset
+    from cogrobot.registry import get_registry
+    from cogrobot.train.latents import cache_key, cached_latents
+    from cogrobot.train.tasks import build_generator
+
+    cfg = config()
+    gen = build_generator("text-to-flow", cfg, get_registry(), 32, run)
+    clips = PreparedDataset(data, "train")
+    logs = []
+    first = cached_latents(
+        gen, clips, ("first_frame", "flow_video"), cache_root=tmp_path, content_hash="h", log=logs.append
+    )
+    again = cached_latents(gen, clips, ("flow_video",), cache_root=tmp_path, content_hash="h", log=logs.append)
+    assert logs[-1].startswith("latents reused") and torch.equal(first["flow_video"], again["flow_video"])
+    with torch.no_grad():
+        direct = gen.encode(torch.stack([clips[i]["flow_video"] for i in range(2)]))
+    torch.testing.assert_close(first["flow_video"][:2], direct, rtol=1e-4, atol=1e-5)
+    key = cache_key(gen, "h", "train")
+    with torch.no_grad():
+        next(gen.autoencoder.parameters()).add_(0.01)
+    assert cache_key(gen, "h", "train") != key  # new autoencoder weights never meet old latents
+    assert cache_key(gen, "other", "train") != cache_key(gen, "h", "train")

@@ -19,13 +19,19 @@ from cogrobot.core.flow_conditioner import FlowConditioner
 
 @dataclass
 class VideoBatch:
-    """One training batch. ``condition`` is the flow video for flow-to-video, else None."""
+    """One training batch. ``condition`` is the flow video for flow-to-video, else None.
 
-    first_frame: torch.Tensor  # (B, 3, H, W) in [-1, 1]
-    video: torch.Tensor  # (B, F, 3, H, W) in [-1, 1]: the target (RGB clip or flow video)
+    ``latents``, when given, holds what the generator's frozen autoencoder makes of the pixels, encoded
+    ahead of time (:mod:`cogrobot.train.latents`): ``"video"`` (the target's latent), ``"first_frame"``
+    (the first-frame condition) and, for flow-to-video, ``"condition"``. Then the pixel fields may be None.
+    """
+
+    first_frame: torch.Tensor | None  # (B, 3, H, W) in [-1, 1]
+    video: torch.Tensor | None  # (B, F, 3, H, W) in [-1, 1]: the target (RGB clip or flow video)
     text: torch.Tensor  # (B, L, D)
     text_mask: torch.Tensor  # (B, L) bool
     condition: torch.Tensor | None = None  # (B, F, 3, H, W) in [-1, 1]
+    latents: dict[str, torch.Tensor] | None = None
 
 
 class VideoGenerator(Component, nn.Module, ABC):

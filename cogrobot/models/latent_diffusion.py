@@ -36,8 +36,11 @@ class DiffusionConfig(ComponentConfig):
     )
     beta_start: float = Field(0.00085, gt=0, description="First beta of the linear schedules.")
     beta_end: float = Field(0.012, gt=0, description="Last beta of the linear schedules.")
-    prediction_type: Literal["epsilon", "v_prediction"] = Field(
-        "epsilon", description="Training target: the added noise (epsilon) or the velocity v (CogVideoX)."
+    prediction_type: Literal["epsilon", "v_prediction", "sample"] = Field(
+        "epsilon",
+        description=(
+            "Training target: the added noise (epsilon), the velocity v (CogVideoX) or the clean latent (sample)."
+        ),
     )
     snr_shift_scale: float = Field(
         1.0,
@@ -158,6 +161,8 @@ class LatentDiffusionGenerator(VideoGenerator):
     def _target(self, latent: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         if self.config.prediction_type == "epsilon":
             return noise
+        if self.config.prediction_type == "sample":
+            return latent
         return self.train_scheduler.get_velocity(latent, noise, t)
 
     # ------------------------------------------------------------------ conditioning
@@ -199,12 +204,25 @@ class LatentDiffusionGenerator(VideoGenerator):
     # ------------------------------------------------------------------ training and sampling
     def loss(self, batch: VideoBatch) -> torch.Tensor:
         """Scalar MSE between the denoiser output and the noise (or v) on a random timestep per clip."""
-        self._check_video(batch.video, "batch.video")
-        with torch.no_grad():
-            latent = self.encode(batch.video)  # (B, C, F', h, w)
-            inpaint = self.first_frame_condition(batch.first_frame)
-        flow_latent = self._flow_latent(batch.condition)
-        noise = torch.randn_like(latent)
+        if batch.latents is not None:  # encoded ahead of time by the same frozen autoencoder
+            latent, inpaint = batch.latents["video"], batch.latents["first_frame"]
+            flow_latent = batch.latents.get("condition") if self.uses_flow else None
+            if tuple(latent.shape[1:]) != tuple(self.latent_shape):
+                raise ValueError(
+                    f"batch.latents['video'] has shape {tuple(latent.shape)}; generator '{self.name}' "
+                    f"makes latents of (B, {', '.join(map(str, self.latent_shape))})"
+                )
+            if self.uses_flow and flow_latent is None:
+                raise ValueError(
+                    f"generator '{self.name}' with conditioner '{self.conditioner.name}' needs the flow latent"
+                )
+        else:
+            self._check_video(batch.video, "batch.video")
+            with torch.no_grad():
+                latent = self.encode(batch.video)  # (B, C, F', h, w)
+                inpaint = self.first_frame_condition(batch.first_frame)
+            flow_latent = self._flow_latent(batch.condition)
+        noise = torch.randn(latent.shape, dtype=latent.dtype, device=latent.device)  # strides do not change the draw
         t = torch.randint(0, self.config.num_train_timesteps, (latent.shape[0],), device=latent.device)
         noisy = self.train_scheduler.add_noise(latent, noise, t)
         pred = self.denoise(

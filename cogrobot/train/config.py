@@ -54,6 +54,13 @@ class TrainConfig(BaseModel):
     checkpoint_every: int = Field(500, ge=1, description="Write a resumable checkpoint every N steps (and at the end).")
     keep_last: int = Field(3, ge=1, description="Keep only the newest K checkpoints.")
     num_workers: int = Field(0, ge=0, description="DataLoader worker processes per rank.")
+    cache_latents: bool = Field(
+        True,
+        description=(
+            "Generators with a frozen autoencoder: encode the training split once (cached next to the "
+            "autoencoder, shared by text-to-flow, flow-to-video and sft) instead of every batch."
+        ),
+    )
     init_from: str | None = Field(
         None,
         description=(

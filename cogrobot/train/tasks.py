@@ -57,13 +57,26 @@ class TextTable:
 
 
 class VideoCollate:
-    """Dataset items -> :class:`VideoBatch` for one task (picklable, for DataLoader workers)."""
+    """Dataset items -> :class:`VideoBatch` for one task (picklable, for DataLoader workers).
+
+    Items of :class:`~cogrobot.train.latents.LatentClips` (pre-encoded latents) become a batch with
+    ``latents`` and no pixels; items of a prepared dataset become a pixel batch.
+    """
 
     def __init__(self, task: str, table: TextTable):
         self.task, self.table = task, table
 
     def __call__(self, items: list[dict]) -> VideoBatch:
         ids = torch.tensor([it["instruction_id"] for it in items])
+        if "first_frame_latent" in items[0]:
+            target = "flow_video" if self.task == "text-to-flow" else "video"
+            latents = {
+                "video": torch.stack([it[f"{target}_latent"] for it in items]),
+                "first_frame": torch.stack([it["first_frame_latent"] for it in items]),
+            }
+            if self.task == "flow-to-video":
+                latents["condition"] = torch.stack([it["flow_video_latent"] for it in items])
+            return VideoBatch(None, None, self.table.tokens[ids], self.table.mask[ids], latents=latents)
         video = torch.stack([it["flow_video" if self.task == "text-to-flow" else "video"] for it in items])
         cond = torch.stack([it["flow_video"] for it in items]) if self.task == "flow-to-video" else None
         return VideoBatch(
@@ -175,10 +188,40 @@ def build_task(task: str, config: RunConfig, run_dir: str | Path, data_dir: str 
             "height/width to match data.num_frames/size"
         )
     collate = VideoCollate(task, TextTable(encoder, clips.instructions))
+    items = clips
+    if tcfg.cache_latents and getattr(gen, "_ae_frozen", False):
+        items = _latent_clips(task, gen, clips, data_dir, run_dir)
     loader = IndexedLoaderFactory(
-        clips, tcfg.batch_size, seed=config.seed, collate=collate, num_workers=tcfg.num_workers
+        items, tcfg.batch_size, seed=config.seed, collate=collate, num_workers=tcfg.num_workers
     )
     return TrainTask(task, gen, gen.loss, loader, tcfg.batch_size)
+
+
+def latent_cache_root(run_dir: str | Path) -> Path:
+    """Where a run's latent caches live: beside its autoencoder (shared with it), else ``train/latents``."""
+    ae = task_dir(run_dir, "autoencoder")
+    return (ae.resolve() / "latents") if ae.is_dir() else Path(run_dir) / "train" / "latents"
+
+
+def _latent_clips(task: str, gen, clips, data_dir, run_dir) -> Dataset:
+    """The split as pre-encoded latents; under torchrun rank 0 encodes while the others wait, then all read."""
+    from cogrobot.data.store import read_manifest
+    from cogrobot.train.latents import TASK_KINDS, LatentClips, cached_latents
+    from cogrobot.train.loop import dist_info, init_distributed
+
+    content_hash = read_manifest(data_dir).get("content_hash") or ""
+    kw = dict(cache_root=latent_cache_root(run_dir), content_hash=content_hash, split="train")
+    rank, world, _ = dist_info()
+    if world > 1:
+        init_distributed()
+        if rank == 0:
+            latents = cached_latents(gen, clips, TASK_KINDS[task], **kw)
+        torch.distributed.barrier()
+        if rank != 0:
+            latents = cached_latents(gen, clips, TASK_KINDS[task], log=lambda _: None, **kw)
+    else:
+        latents = cached_latents(gen, clips, TASK_KINDS[task], **kw)
+    return LatentClips(clips, latents)
 
 
 # ---------------------------------------------------------------------------------------- entry points
