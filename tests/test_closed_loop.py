@@ -75,10 +75,11 @@ def test_wilson_interval_known_values():
 
 
 def test_protocol_matched_seeds_and_report(tmp_path):
-    sim, cfg = LineSim(), EvalConfig(seeds=3, runs=2, max_steps=20, animations=1)
+    sim, cfg = LineSim(), EvalConfig(seeds=3, runs=2, max_steps=20, animations=1, first_env_seed=0)
     summary = evaluate(sim, StepController, OraclePlanner(frames=5, frame_interval=2), cfg, tmp_path, progress=False)
     envs = [e["env_seed"] for e in summary["episodes_detail"]]
     assert envs == [0, 1, 1000, 1001, 2000, 2001]
+    assert EvalConfig().first_env_seed >= 100_000  # by default never a demonstration's seed (they count from 0)
     assert summary["episodes"] == 6 and summary["success_rate"] == 1.0 and summary["per_seed"] == [1.0, 1.0, 1.0]
     assert summary["std"] == 0.0 and summary["wilson_95"][1] == 1.0
     on_disk = json.loads((tmp_path / "eval.json").read_text())

@@ -41,6 +41,13 @@ import click
 )
 @click.option("--sample-steps", default=10, show_default=True, type=click.IntRange(1), help="DDIM steps per plan.")
 @click.option("--animations", default=2, show_default=True, type=click.IntRange(0), help="Rollouts to animate.")
+@click.option(
+    "--first-env-seed",
+    default=100_000,
+    show_default=True,
+    type=click.IntRange(0),
+    help="Simulator seed of seed 0 run 0 (seed s, run r: +1000 s + r); kept apart from demonstration seeds.",
+)
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Simulator config field, e.g. image_size=64.")
 @click.option(
     "--out",
@@ -61,6 +68,7 @@ def eval_cmd(
     frame_interval,
     sample_steps,
     animations,
+    first_env_seed,
     sets,
     out,
 ):
@@ -95,6 +103,7 @@ def eval_cmd(
         replan_every=replan_every,
         goal_frame=goal_frame,
         animations=animations,
+        first_env_seed=first_env_seed,
     )
     label = "none" if plan is None else ("oracle" if planner == "oracle" else Path(planner).name)
     out = Path(out) if out else Path(policy_path) / "eval" / f"{sim_name}-{sim.config.task}-{label}"

@@ -35,6 +35,14 @@ class EvalConfig(BaseModel):
     replan_every: int = Field(8, ge=1, description="Control steps between two video plans (when a chunk is due).")
     goal_frame: int = Field(-1, description="Index of the predicted frame used as the policy's goal (-1 = last).")
     animations: int = Field(2, ge=0, description="How many rollouts to save as animations (plan beside executed).")
+    first_env_seed: int = Field(
+        100_000,
+        ge=0,
+        description=(
+            "Simulator seed of seed 0, run 0; seed s, run r resets with first_env_seed + 1000 s + r. The default "
+            "keeps evaluation apart from the seeds demonstrations are made with (cogrobot sim demos counts from 0)."
+        ),
+    )
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -64,7 +72,7 @@ def rollout(
     sim: Simulator, controller, planner: Planner | None, cfg: EvalConfig, seed: int, run: int, record: bool = False
 ) -> Rollout:
     """One episode. ``controller`` is a :class:`cogrobot.policy.control.RecedingHorizon`."""
-    env_seed = 1000 * seed + run
+    env_seed = cfg.first_env_seed + 1000 * seed + run
     out = Rollout(seed, run, env_seed)
     try:
         if planner is not None:  # an oracle rolls out the expert here: not part of the per-step timings

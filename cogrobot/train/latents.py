@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch.utils.data import Dataset
 
@@ -119,7 +120,7 @@ class LatentClips(Dataset):
     """Items of a split as ``{"instruction_id", <kind>_latent...}``: no pixels are read."""
 
     def __init__(self, clips, latents: dict[str, torch.Tensor]):
-        self.instruction_id = torch.as_tensor(clips.arrays["instruction_id"][:]).long()
+        self.instruction_id = torch.from_numpy(np.array(clips.arrays["instruction_id"], dtype=np.int64))
         self.latents = latents
         n = len(self.instruction_id)
         bad = {k: v.shape[0] for k, v in latents.items() if v.shape[0] != n}
