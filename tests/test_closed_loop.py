@@ -122,3 +122,29 @@ def test_oracle_goals_come_from_the_expert_rollout_of_the_same_seed():
     assert plan.frames.shape == (4, 8, 8, 3)
     # frame j is the expert's frame at step 1 + 3j, the last one held at the end of the demo (9 steps)
     assert np.abs(brightness[1:] - [(0.2 + 0.1 * k) * 100 for k in (4, 7, 9)]).max() <= 1
+
+
+def test_eval_table_from_eval_json(tmp_path):
+    from click.testing import CliRunner
+
+    from cogrobot.cli import main
+    from cogrobot.io import write_json
+
+    def summary(task, planner, per_seed):
+        wins = int(sum(per_seed) * 2)
+        return {
+            "task": task, "planner": planner, "policy_type": "goal-diffusion", "per_seed": per_seed,
+            "mean": float(np.mean(per_seed)), "std": float(np.std(per_seed, ddof=1)),
+            "successes": wins, "episodes": 2 * len(per_seed),
+        }  # fmt: skip
+
+    write_json(tmp_path / "a" / "eval.json", summary("lift", "oracle", [1.0, 0.5]))
+    write_json(tmp_path / "b.json", summary("cube", "oracle", [0.0, 0.0]))
+    args = ["eval-table", str(tmp_path / "a"), str(tmp_path / "b.json"), "--out", str(tmp_path / "t.md")]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert "| Method | lift | cube |" in res.output
+    assert "| goal-diffusion / oracle | 75.0 ± 35.4 (3/4) | 0.0 ± 0.0 (0/4) |" in res.output
+    assert (tmp_path / "t.md").read_text() == res.output
+    bad = CliRunner().invoke(main, ["eval-table", str(tmp_path / "a"), "--label", "x", "--label", "y"])
+    assert bad.exit_code != 0 and "--label given 2 times for 1 evaluations" in bad.output

@@ -21,6 +21,7 @@ COMMANDS = {
     "run": "cogrobot.cli.run:run",
     "ablate": "cogrobot.cli.run:ablate",
     "eval": "cogrobot.cli.eval:eval_cmd",
+    "eval-table": "cogrobot.cli.eval:eval_table",
     "data": "cogrobot.cli.data:data",
     "train": "cogrobot.cli.train:train",
     "predict": "cogrobot.cli.predict:predict",

@@ -112,6 +112,7 @@ def eval_cmd(
     finally:
         sim.close()
     summary["policy"], summary["planner"] = str(policy_path), label
+    summary["policy_type"] = policy.name
     summary["simulator"], summary["task"] = sim_name, sim.config.task
     from cogrobot.io import write_json
 
@@ -126,3 +127,35 @@ def eval_cmd(
         f"success {summary['mean']:.2f} ± {summary['std']:.2f} over {seeds} seeds x {runs} runs; "
         f"details in {out / 'eval.json'}"
     )
+
+
+@click.command("eval-table")
+@click.argument("evals", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option(
+    "--label",
+    "labels",
+    multiple=True,
+    help="Row name for each EVAL in order (default: policy type / planner); equal labels share a row.",
+)
+@click.option("--out", default=None, type=click.Path(dir_okay=False), help="Also write the table to this file.")
+def eval_table(evals, labels, out):
+    """Markdown table of closed-loop success (mean ± std over seeds) from eval.json files or their folders."""
+    from cogrobot.control.closed_loop import success_table
+    from cogrobot.core.errors import ConfigError
+    from cogrobot.io import read_json, write_text
+
+    if labels and len(labels) != len(evals):
+        raise ConfigError(f"--label given {len(labels)} times for {len(evals)} evaluations; give one per EVAL or none")
+    summaries = []
+    for e in evals:
+        path = Path(e) / "eval.json" if Path(e).is_dir() else Path(e)
+        if not path.is_file():
+            raise ConfigError(f"{path}: no eval.json (run 'cogrobot eval' first)")
+        data = read_json(path)
+        if "mean" not in data or "task" not in data:
+            raise ConfigError(f"{path}: not an eval.json written by 'cogrobot eval' (no 'mean' or 'task')")
+        summaries.append(data)
+    table = success_table(summaries, list(labels) or None)
+    click.echo(table, nl=False)
+    if out:
+        write_text(out, table)

@@ -229,3 +229,22 @@ def write_outputs(out_dir: Path, recorded: list[Rollout], summary: dict) -> None
 
 
 __all__ = ["EvalConfig", "Rollout", "evaluate", "rollout", "summarize_rollouts", "wilson_interval", "GoalPolicy"]
+
+
+def success_table(summaries: list[dict], labels: list[str] | None = None) -> str:
+    """A markdown table of closed-loop results (the paper's shape): one row per method, one column per task.
+
+    ``summaries`` are ``eval.json`` contents; a row is named by ``labels[i]`` (default: the policy's
+    type and its planner). Cells are ``mean ± std`` of the per-seed success rates (in %), with the
+    episode count; a task a method was not run on is ``-``.
+    """
+    labels = labels or [f"{s.get('policy_type', s.get('policy', '?'))} / {s.get('planner', '?')}" for s in summaries]
+    tasks = list(dict.fromkeys(s.get("task", "?") for s in summaries))
+    rows: dict[str, dict[str, str]] = {}
+    for label, s in zip(labels, summaries):
+        cell = f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f} ({s['successes']}/{s['episodes']})"
+        rows.setdefault(label, {})[s.get("task", "?")] = cell
+    lines = ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for label, cells in rows.items():
+        lines.append(f"| {label} | " + " | ".join(cells.get(t, "-") for t in tasks) + " |")
+    return "\n".join(lines) + "\n"
