@@ -25,6 +25,7 @@ COLUMNS = (
     ("fvd", "FVD ↓"),
     ("epe", "Flow EPE (px) ↓"),
     ("epe_zero_flow", "EPE of zero flow (px)"),
+    ("psnr_still", "PSNR of a still frame"),
 )
 
 
@@ -106,7 +107,7 @@ def aggregate(rows: list[dict]) -> list[dict]:
         group = [r for r in rows if (r["dataset"], r["variant"]) == (dataset, variant)]
         entry = {"dataset": dataset, "variant": variant, "seeds": len(group)}
         for key, _ in COLUMNS:
-            vals = [r[key] for r in group if r[key] is not None]
+            vals = [r[key] for r in group if r.get(key) is not None]  # rows from older runs may lack a metric
             entry[key] = (
                 {
                     "mean": float(np.mean(vals)),

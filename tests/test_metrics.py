@@ -106,6 +106,12 @@ def test_evaluate_skips_given_first_frame_by_default(tmp_path):
     assert m["psnr"]["mean"] == pytest.approx(20.0, abs=1e-4) and m["psnr"]["std"] == pytest.approx(0.0, abs=1e-6)
     assert m["epe"]["mean"] == pytest.approx(2.0) and m["epe_zero_flow"]["mean"] == pytest.approx(0.0)
     assert [c["id"] for c in r["clips"]] == ["a", "b"] and r["clips"][0]["psnr"] == pytest.approx(20.0, abs=1e-4)
+    # Still-frame baseline: frames 1..2 (0.0) against copies of frame 0 (0.5): MSE 0.25 -> 6.02 dB.
+    assert m["psnr_still"]["mean"] == pytest.approx(10 * math.log10(4), abs=1e-4)
+    static = const_video([0.3, 0.3, 0.3]).repeat(2, 1, 1, 1, 1)
+    r = evaluate(pred, static)
+    assert r["metrics"]["psnr_still"]["mean"] == pytest.approx(M.PSNR_CAP_DB)  # a still frame is exact here
+    assert r["metrics"]["ssim_still"]["mean"] == pytest.approx(1.0, abs=1e-3) and r["clips"][0]["ssim_still"]
     with_first = evaluate(pred, target, EvalConfig(score_first_frame=True))
     assert with_first["metrics"]["psnr"]["mean"] == pytest.approx((20 * math.log10(2) + 40) / 3, abs=1e-3)
 

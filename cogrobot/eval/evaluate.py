@@ -9,6 +9,10 @@ Use :class:`VideoEvaluator` over the validation set in batches (``update`` as of
                  "fvd": {"available": true, "value": ..., "n": N, ...}, ...},
      "clips": [{"id": ..., "psnr": ..., "ssim": ..., "lpips": null, "epe": ..., "epe_zero_flow": ...}, ...]}
 
+``psnr_still`` / ``ssim_still`` score the still-frame baseline (every frame a copy of the given first
+frame), as ``epe_zero_flow`` scores predicting no motion: a generator must beat them to show it
+predicts motion at all, since a static background dominates both metrics.
+
 A metric that could not be computed has ``available: false`` and a one-line reason; its per-clip
 values are null. Nothing reports a number from a network without its trained weights.
 """
@@ -37,8 +41,10 @@ METRIC_INFO = {
     "fvd": ("FVD (I3D)", "", "lower"),
     "epe": ("Flow EPE", "px", "lower"),
     "epe_zero_flow": ("Flow EPE, zero-flow baseline", "px", "lower"),
+    "psnr_still": ("PSNR, still-frame baseline", "dB", "higher"),
+    "ssim_still": ("SSIM, still-frame baseline", "", "higher"),
 }
-PER_CLIP = ("psnr", "ssim", "lpips", "epe", "epe_zero_flow")
+PER_CLIP = ("psnr", "ssim", "lpips", "epe", "epe_zero_flow", "psnr_still", "ssim_still")
 
 
 class VideoEvaluator:
@@ -74,6 +80,10 @@ class VideoEvaluator:
         self.ids.extend(ids if ids is not None else [f"clip{len(self.ids) + i}" for i in range(b)])
         self.values["psnr"].extend(M.psnr_per_clip(p, t).tolist())
         self.values["ssim"].extend(M.ssim_per_clip(p, t).tolist())
+        # The still-frame baseline: every frame a copy of the given frame 0 (a model that predicts no motion).
+        still = M.scored_frames(target[:, :1].expand_as(target), first)
+        self.values["psnr_still"].extend(M.psnr_per_clip(still, t).tolist())
+        self.values["ssim_still"].extend(M.ssim_per_clip(still, t).tolist())
         if not isinstance(self.lpips, Unavailable) and min(p.shape[-2:]) < MIN_SIZE:
             self.lpips = Unavailable(
                 "lpips", f"frames of {p.shape[-2]}x{p.shape[-1]} are below the {MIN_SIZE}x{MIN_SIZE} AlexNet needs"
