@@ -239,3 +239,30 @@ def test_latent_cache_is_reused_and_keyed_by_the_autoencoder(tmp_path, run, data
         next(gen.autoencoder.parameters()).add_(0.01)
     assert cache_key(gen, "h", "train") != key  # new autoencoder weights never meet old latents
     assert cache_key(gen, "other", "train") != cache_key(gen, "h", "train")
+
+
+def test_eval_flow_scores_generated_flow_against_zero_flow(tmp_path, run, data):
+    from cogrobot.data.dataset import PreparedDataset
+    from cogrobot.io import read_json
+
+    out = tmp_path / "epe.json"
+    res = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--data", str(data), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    r = read_json(out)
+    val = PreparedDataset(data, "val")
+    assert r["clips"] == len(val) and "beats zero flow" in res.output
+    norm = load_normalizer(data)
+    arrays = open_split(data, "val")
+    zero = [  # the baseline by hand: the mean magnitude of the decoded ground-truth flow
+        float(
+            np.linalg.norm(
+                np.asarray(norm.decode(np.asarray(arrays["flow_video"][i]), float(arrays["max_mag"][i]))), axis=-1
+            ).mean()
+        )
+        for i in range(len(val))
+    ]
+    assert r["epe_zero_flow"]["mean"] == pytest.approx(np.mean(zero), rel=1e-3)
+    diff = r["epe"]["mean"] - r["epe_zero_flow"]["mean"]
+    assert r["epe_minus_zero"]["mean"] == pytest.approx(diff, abs=1e-5)
+    again = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--data", str(data), "--out", str(out)])
+    assert again.exit_code == 0 and read_json(out)["epe"] == r["epe"]  # seeded: the same numbers

@@ -22,6 +22,7 @@ COMMANDS = {
     "ablate": "cogrobot.cli.run:ablate",
     "eval": "cogrobot.cli.eval:eval_cmd",
     "eval-table": "cogrobot.cli.eval:eval_table",
+    "eval-flow": "cogrobot.cli.eval:eval_flow",
     "data": "cogrobot.cli.data:data",
     "train": "cogrobot.cli.train:train",
     "predict": "cogrobot.cli.predict:predict",

@@ -159,3 +159,87 @@ def eval_table(evals, labels, out):
     click.echo(table, nl=False)
     if out:
         write_text(out, table)
+
+
+@click.command("eval-flow")
+@click.option(
+    "--run",
+    "run_dir",
+    required=True,
+    type=click.Path(exists=True, file_okay=False),
+    help="Run with a text-to-flow model.",
+)
+@click.option(
+    "--data", "data_dir", required=True, type=click.Path(exists=True, file_okay=False), help="Prepared dataset."
+)
+@click.option("--split", default="val", show_default=True, help="Split to score.")
+@click.option("--clips", default=0, show_default=True, type=click.IntRange(0), help="Clips, evenly spaced; 0 = all.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Sampling noise seed (clip i uses seed + i).")
+@click.option("--steps", default=10, show_default=True, type=click.IntRange(1), help="DDIM steps per flow video.")
+@click.option("--batch", default=8, show_default=True, type=click.IntRange(1), help="Clips sampled together.")
+@click.option("--out", default=None, type=click.Path(dir_okay=False), help="Write the result as JSON here too.")
+def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
+    """End-point error of a run's generated flow against the ground truth, and against predicting zero flow.
+
+    Prints per-metric mean ± std with a 95% t-interval and the paired difference EPE - zero-flow EPE
+    (negative: the model beats predicting no motion).
+    """
+    import numpy as np
+    import torch
+
+    from cogrobot.control.planner import to_uint8
+    from cogrobot.core.errors import ConfigError, DataError
+    from cogrobot.data.dataset import PreparedDataset
+    from cogrobot.data.store import load_normalizer
+    from cogrobot.eval import metrics as M
+    from cogrobot.eval.stats import summarize
+    from cogrobot.io import write_json
+    from cogrobot.train.predict import load_run
+
+    models = load_run(run_dir)
+    gen, encoder = models["flow"], models["text_encoder"]
+    if gen is None:
+        raise ConfigError(f"{run_dir}: no text-to-flow model (train/text-to-flow/model)")
+    ds = PreparedDataset(data_dir, split)
+    if len(ds) == 0:
+        raise DataError(f"{data_dir}: split '{split}' has no clips")
+    norm = load_normalizer(data_dir)
+    picked = list(range(len(ds))) if not clips else sorted({int(round(x)) for x in np.linspace(0, len(ds) - 1, clips)})
+    epe, zero = [], []
+    for lo in range(0, len(picked), batch):
+        items = [ds[i] for i in picked[lo : lo + batch]]
+        first = torch.stack([it["first_frame"] for it in items])
+        tokens, mask = encoder.encode([it["instruction"] for it in items])
+        for k, it in enumerate(items):  # one noise seed per clip, independent of the batching
+            g = torch.Generator().manual_seed(seed + picked[lo + k])
+            video = gen.sample(first[k : k + 1], tokens[k : k + 1], mask[k : k + 1], steps=steps, generator=g)
+            mag = float(it["flow_max_mag"])
+            gt = torch.as_tensor(norm.decode(to_uint8(it["flow_video"][None]), mag))[None]
+            pred = torch.as_tensor(norm.decode(to_uint8(video), mag))[None]
+            epe.append(float(M.epe_per_clip(pred, gt)[0]))
+            zero.append(float(M.zero_flow_epe_per_clip(gt)[0]))
+    diff = [a - b for a, b in zip(epe, zero)]
+    result = {
+        "run": str(run_dir),
+        "data": str(data_dir),
+        "split": split,
+        "clips": len(picked),
+        "seed": seed,
+        "steps": steps,
+        "epe": summarize(epe),
+        "epe_zero_flow": summarize(zero),
+        "epe_minus_zero": summarize(diff),
+        "clips_beating_zero": int(sum(d < 0 for d in diff)),
+    }
+
+    def fmt(s):
+        ci = f" [{s['ci_low']:.3f}, {s['ci_high']:.3f}]" if s["ci_low"] is not None else ""
+        return f"{s['mean']:.3f} ± {(s['std'] or 0):.3f}{ci}"
+
+    click.echo(f"{len(picked)} clips of {split}, seed {seed}, {steps} DDIM steps")
+    click.echo(f"flow EPE (px)            {fmt(result['epe'])}")
+    click.echo(f"zero-flow EPE (px)       {fmt(result['epe_zero_flow'])}")
+    click.echo(f"EPE - zero-flow (paired) {fmt(result['epe_minus_zero'])}")
+    click.echo(f"clips where the model beats zero flow: {result['clips_beating_zero']} / {len(picked)}")
+    if out:
+        write_json(out, result)
