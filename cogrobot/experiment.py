@@ -207,7 +207,10 @@ def stage_evaluate(ctx, out: Path) -> dict:
         flow_pred = norm.decode(plan.flow_video, mag)[None] if plan.flow_video is not None else None
         cid = f"{item['episode']}@{item['start']}"
         chw = lambda v: np.moveaxis(v, -1, -3)[None]  # noqa: E731  (F, H, W, 3) -> (1, F, 3, H, W)
-        evaluator.update(chw(plan.frames), chw(gt), flow_pred, flow_gt, [cid])
+        oracle = None
+        if models["video"].uses_flow:  # the same clip from the ground-truth flow: what perfect flow would give
+            oracle = chw(planner.video_from_flow(gt[0], item["instruction"], gt_flow))
+        evaluator.update(chw(plan.frames), chw(gt), flow_pred, flow_gt, [cid], pred_from_gt_flow=oracle)
         if n < ctx.config.sampling.report_samples:
             for k, v in zip(keep, (cid, item["instruction"], gt, gt_flow, plan.flow_video, plan.frames)):
                 keep[k].append(v)

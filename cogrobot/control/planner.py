@@ -103,6 +103,19 @@ class VideoPlanner(Planner):
         seconds["video"] = time.perf_counter() - t0
         return Plan(to_uint8(video), to_uint8(flow_video) if flow_video is not None else None, seconds)
 
+    @torch.no_grad()
+    def video_from_flow(self, frame: np.ndarray, instruction: str, flow_video: np.ndarray) -> np.ndarray:
+        """The flow-to-video model's clip from a given flow video (F, H, W, 3) uint8, e.g. the ground truth's."""
+        if not self.video.uses_flow:
+            raise ValueError(f"generator '{self.video.name}' is not conditioned on flow")
+        _, h, w = self.video.video_shape
+        x = _to_model(frame, (h, w), self.device)
+        text, mask = self.text_encoder.encode([instruction])
+        cond = torch.from_numpy(np.ascontiguousarray(flow_video)).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+        video = self.video.sample(x, text.to(self.device), mask.to(self.device), cond[None].to(self.device),
+                                  steps=self.steps, generator=self.generator)  # fmt: skip
+        return to_uint8(video)
+
 
 class OraclePlanner(Planner):
     """Goals from the expert's own rollout from the same seed: what a perfect video model would predict."""

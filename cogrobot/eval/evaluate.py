@@ -43,8 +43,10 @@ METRIC_INFO = {
     "epe_zero_flow": ("Flow EPE, zero-flow baseline", "px", "lower"),
     "psnr_still": ("PSNR, still-frame baseline", "dB", "higher"),
     "ssim_still": ("SSIM, still-frame baseline", "", "higher"),
+    "psnr_gt_flow": ("PSNR, video from ground-truth flow", "dB", "higher"),
+    "ssim_gt_flow": ("SSIM, video from ground-truth flow", "", "higher"),
 }
-PER_CLIP = ("psnr", "ssim", "lpips", "epe", "epe_zero_flow", "psnr_still", "ssim_still")
+PER_CLIP = ("psnr", "ssim", "lpips", "epe", "epe_zero_flow", "psnr_still", "ssim_still", "psnr_gt_flow", "ssim_gt_flow")
 
 
 class VideoEvaluator:
@@ -66,10 +68,14 @@ class VideoEvaluator:
         self.feats: dict[str, list[np.ndarray]] = {"real": [], "fake": []}
         self.flow_missing = ""
 
-    def update(self, pred, target, flow_pred=None, flow_gt=None, ids: list[str] | None = None) -> None:
+    def update(
+        self, pred, target, flow_pred=None, flow_gt=None, ids: list[str] | None = None, pred_from_gt_flow=None
+    ) -> None:
         """Add a batch: videos (B,F,3,H,W) uint8 or float [0,1]; flows (B,F',H,W,2) in pixels, f_{0->i}.
 
         ``flow_gt`` alone gives the zero-flow baseline; ``flow_pred`` needs ``flow_gt``.
+        ``pred_from_gt_flow``: the flow-to-video model's clips sampled from the ground-truth flow
+        instead of the generated one (the upper bound a perfect text-to-flow model would give).
         """
         pred, target = M.as_video(pred, "pred"), M.as_video(target, "target")
         first = self.config.score_first_frame
@@ -84,6 +90,13 @@ class VideoEvaluator:
         still = M.scored_frames(target[:, :1].expand_as(target), first)
         self.values["psnr_still"].extend(M.psnr_per_clip(still, t).tolist())
         self.values["ssim_still"].extend(M.ssim_per_clip(still, t).tolist())
+        if pred_from_gt_flow is None:
+            self.values["psnr_gt_flow"].extend([None] * b)
+            self.values["ssim_gt_flow"].extend([None] * b)
+        else:
+            o = M.scored_frames(M.as_video(pred_from_gt_flow, "pred_from_gt_flow"), first)
+            self.values["psnr_gt_flow"].extend(M.psnr_per_clip(o, t).tolist())
+            self.values["ssim_gt_flow"].extend(M.ssim_per_clip(o, t).tolist())
         if not isinstance(self.lpips, Unavailable) and min(p.shape[-2:]) < MIN_SIZE:
             self.lpips = Unavailable(
                 "lpips", f"frames of {p.shape[-2]}x{p.shape[-1]} are below the {MIN_SIZE}x{MIN_SIZE} AlexNet needs"
@@ -130,6 +143,8 @@ class VideoEvaluator:
             if any(v is None for v in vals):
                 if name == "lpips":
                     reason = self.lpips.reason
+                elif name in ("psnr_gt_flow", "ssim_gt_flow"):
+                    reason = "not a flow-guided run (no flow-to-video model)"
                 else:
                     reason = "no ground-truth flow given" if name == "epe_zero_flow" else self.flow_missing
                 if not all(v is None for v in vals):
