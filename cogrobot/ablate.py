@@ -26,6 +26,7 @@ COLUMNS = (
     ("epe", "Flow EPE (px) ↓"),
     ("epe_zero_flow", "EPE of zero flow (px)"),
     ("psnr_still", "PSNR of a still frame"),
+    ("psnr_autoencoder", "PSNR of the autoencoder (ceiling)"),
     ("psnr_gt_flow", "PSNR from GT flow"),
 )
 

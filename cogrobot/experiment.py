@@ -181,6 +181,8 @@ def _pick(n_total: int, n: int) -> list[int]:
 
 def stage_evaluate(ctx, out: Path) -> dict:
     """Generate every chosen validation clip from its first frame and instruction; score it."""
+    import torch
+
     from cogrobot.control.planner import VideoPlanner, to_uint8
     from cogrobot.data.dataset import PreparedDataset
     from cogrobot.data.store import load_normalizer
@@ -210,7 +212,14 @@ def stage_evaluate(ctx, out: Path) -> dict:
         oracle = None
         if models["video"].uses_flow:  # the same clip from the ground-truth flow: what perfect flow would give
             oracle = chw(planner.video_from_flow(gt[0], item["instruction"], gt_flow))
-        evaluator.update(chw(plan.frames), chw(gt), flow_pred, flow_gt, [cid], pred_from_gt_flow=oracle)
+        recon = None
+        if hasattr(models["video"], "encode") and hasattr(models["video"], "decode"):
+            with torch.no_grad():
+                recon = to_uint8(models["video"].decode(models["video"].encode(item["video"][None])))
+            recon = chw(recon)
+        evaluator.update(
+            chw(plan.frames), chw(gt), flow_pred, flow_gt, [cid], pred_from_gt_flow=oracle, reconstruction=recon
+        )
         if n < ctx.config.sampling.report_samples:
             for k, v in zip(keep, (cid, item["instruction"], gt, gt_flow, plan.flow_video, plan.frames)):
                 keep[k].append(v)

@@ -111,12 +111,14 @@ def test_evaluate_skips_given_first_frame_by_default(tmp_path):
     static = const_video([0.3, 0.3, 0.3]).repeat(2, 1, 1, 1, 1)
     r = evaluate(pred, static)
     assert r["metrics"]["psnr_still"]["mean"] == pytest.approx(M.PSNR_CAP_DB)  # a still frame is exact here
-    assert r["metrics"]["psnr_gt_flow"]["available"] is False and "not a flow-guided run" in (
-        r["metrics"]["psnr_gt_flow"]["reason"]
+    assert (
+        r["metrics"]["psnr_gt_flow"]["available"] is False
+        and "not a flow-guided run" in (r["metrics"]["psnr_gt_flow"]["reason"])
     )
     ev = VideoEvaluator()
-    ev.update(pred, target, pred_from_gt_flow=target)  # a perfect clip from the ground-truth flow
+    ev.update(pred, target, pred_from_gt_flow=target, reconstruction=pred)  # perfect clip from the GT flow
     assert ev.result()["metrics"]["psnr_gt_flow"]["mean"] == pytest.approx(M.PSNR_CAP_DB)
+    assert ev.result()["metrics"]["psnr_autoencoder"]["mean"] == pytest.approx(20.0, abs=1e-4)  # = PSNR of pred
     assert r["metrics"]["ssim_still"]["mean"] == pytest.approx(1.0, abs=1e-3) and r["clips"][0]["ssim_still"]
     with_first = evaluate(pred, target, EvalConfig(score_first_frame=True))
     assert with_first["metrics"]["psnr"]["mean"] == pytest.approx((20 * math.log10(2) + 40) / 3, abs=1e-3)
@@ -132,7 +134,7 @@ def test_unavailable_metrics_are_notices_not_numbers(tmp_path):
     assert all(c["lpips"] is None for c in r["clips"])
     path = write_metrics(tmp_path / "run", r)
     md = (tmp_path / "run" / "metrics.md").read_text()
-    assert path.name == "metrics.json" and md.count("| unavailable |") == 6 and "t-interval" in md  # + 2 GT-flow rows
+    assert path.name == "metrics.json" and md.count("| unavailable |") == 7 and "t-interval" in md  # + GT-flow, AE
     assert markdown_table(r) == md
 
 

@@ -43,10 +43,22 @@ METRIC_INFO = {
     "epe_zero_flow": ("Flow EPE, zero-flow baseline", "px", "lower"),
     "psnr_still": ("PSNR, still-frame baseline", "dB", "higher"),
     "ssim_still": ("SSIM, still-frame baseline", "", "higher"),
+    "psnr_autoencoder": ("PSNR, autoencoder reconstruction (ceiling)", "dB", "higher"),
     "psnr_gt_flow": ("PSNR, video from ground-truth flow", "dB", "higher"),
     "ssim_gt_flow": ("SSIM, video from ground-truth flow", "", "higher"),
 }
-PER_CLIP = ("psnr", "ssim", "lpips", "epe", "epe_zero_flow", "psnr_still", "ssim_still", "psnr_gt_flow", "ssim_gt_flow")
+PER_CLIP = (
+    "psnr",
+    "ssim",
+    "lpips",
+    "epe",
+    "epe_zero_flow",
+    "psnr_still",
+    "ssim_still",
+    "psnr_autoencoder",
+    "psnr_gt_flow",
+    "ssim_gt_flow",
+)
 
 
 class VideoEvaluator:
@@ -69,13 +81,22 @@ class VideoEvaluator:
         self.flow_missing = ""
 
     def update(
-        self, pred, target, flow_pred=None, flow_gt=None, ids: list[str] | None = None, pred_from_gt_flow=None
+        self,
+        pred,
+        target,
+        flow_pred=None,
+        flow_gt=None,
+        ids: list[str] | None = None,
+        pred_from_gt_flow=None,
+        reconstruction=None,
     ) -> None:
         """Add a batch: videos (B,F,3,H,W) uint8 or float [0,1]; flows (B,F',H,W,2) in pixels, f_{0->i}.
 
         ``flow_gt`` alone gives the zero-flow baseline; ``flow_pred`` needs ``flow_gt``.
         ``pred_from_gt_flow``: the flow-to-video model's clips sampled from the ground-truth flow
         instead of the generated one (the upper bound a perfect text-to-flow model would give).
+        ``reconstruction``: the target passed through the generator's autoencoder (the ceiling of any
+        generator that decodes with it).
         """
         pred, target = M.as_video(pred, "pred"), M.as_video(target, "target")
         first = self.config.score_first_frame
@@ -90,6 +111,11 @@ class VideoEvaluator:
         still = M.scored_frames(target[:, :1].expand_as(target), first)
         self.values["psnr_still"].extend(M.psnr_per_clip(still, t).tolist())
         self.values["ssim_still"].extend(M.ssim_per_clip(still, t).tolist())
+        if reconstruction is None:
+            self.values["psnr_autoencoder"].extend([None] * b)
+        else:
+            rec = M.scored_frames(M.as_video(reconstruction, "reconstruction"), first)
+            self.values["psnr_autoencoder"].extend(M.psnr_per_clip(rec, t).tolist())
         if pred_from_gt_flow is None:
             self.values["psnr_gt_flow"].extend([None] * b)
             self.values["ssim_gt_flow"].extend([None] * b)
@@ -145,6 +171,8 @@ class VideoEvaluator:
                     reason = self.lpips.reason
                 elif name in ("psnr_gt_flow", "ssim_gt_flow"):
                     reason = "not a flow-guided run (no flow-to-video model)"
+                elif name == "psnr_autoencoder":
+                    reason = "no autoencoder reconstruction given"
                 else:
                     reason = "no ground-truth flow given" if name == "epe_zero_flow" else self.flow_missing
                 if not all(v is None for v in vals):
