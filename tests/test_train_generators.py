@@ -264,5 +264,6 @@ def test_eval_flow_scores_generated_flow_against_zero_flow(tmp_path, run, data):
     assert r["epe_zero_flow"]["mean"] == pytest.approx(np.mean(zero), rel=1e-3)
     diff = r["epe"]["mean"] - r["epe_zero_flow"]["mean"]
     assert r["epe_minus_zero"]["mean"] == pytest.approx(diff, abs=1e-5)
+    assert r["epe_autoencoder"]["n"] == len(val) and r["epe_autoencoder"]["mean"] >= 0
     again = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--data", str(data), "--out", str(out)])
     assert again.exit_code == 0 and read_json(out)["epe"] == r["epe"]  # seeded: the same numbers

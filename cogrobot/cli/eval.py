@@ -181,8 +181,9 @@ def eval_table(evals, labels, out):
 def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
     """End-point error of a run's generated flow against the ground truth, and against predicting zero flow.
 
-    Prints per-metric mean ± std with a 95% t-interval and the paired difference EPE - zero-flow EPE
-    (negative: the model beats predicting no motion).
+    Prints per-metric mean ± std with a 95% t-interval, the paired difference EPE - zero-flow EPE
+    (negative: the model beats predicting no motion) and the autoencoder's own EPE on the ground-truth
+    flow video (the floor for any generator decoding with it).
     """
     import numpy as np
     import torch
@@ -205,7 +206,7 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
         raise DataError(f"{data_dir}: split '{split}' has no clips")
     norm = load_normalizer(data_dir)
     picked = list(range(len(ds))) if not clips else sorted({int(round(x)) for x in np.linspace(0, len(ds) - 1, clips)})
-    epe, zero = [], []
+    epe, zero, floor = [], [], []
     for lo in range(0, len(picked), batch):
         items = [ds[i] for i in picked[lo : lo + batch]]
         first = torch.stack([it["first_frame"] for it in items])
@@ -218,6 +219,9 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
             pred = torch.as_tensor(norm.decode(to_uint8(video), mag))[None]
             epe.append(float(M.epe_per_clip(pred, gt)[0]))
             zero.append(float(M.zero_flow_epe_per_clip(gt)[0]))
+            with torch.no_grad():  # the autoencoder's own error on this flow video: no generator gets below it
+                rec = gen.decode(gen.encode(it["flow_video"][None])).clamp(-1, 1)
+            floor.append(float(M.epe_per_clip(torch.as_tensor(norm.decode(to_uint8(rec), mag))[None], gt)[0]))
     diff = [a - b for a, b in zip(epe, zero)]
     result = {
         "run": str(run_dir),
@@ -229,6 +233,7 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
         "epe": summarize(epe),
         "epe_zero_flow": summarize(zero),
         "epe_minus_zero": summarize(diff),
+        "epe_autoencoder": summarize(floor),
         "clips_beating_zero": int(sum(d < 0 for d in diff)),
     }
 
@@ -240,6 +245,7 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
     click.echo(f"flow EPE (px)            {fmt(result['epe'])}")
     click.echo(f"zero-flow EPE (px)       {fmt(result['epe_zero_flow'])}")
     click.echo(f"EPE - zero-flow (paired) {fmt(result['epe_minus_zero'])}")
+    click.echo(f"autoencoder floor (px)   {fmt(result['epe_autoencoder'])}  (the GT flow through the autoencoder)")
     click.echo(f"clips where the model beats zero flow: {result['clips_beating_zero']} / {len(picked)}")
     if out:
         write_json(out, result)
