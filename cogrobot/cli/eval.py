@@ -235,6 +235,10 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
         "epe_minus_zero": summarize(diff),
         "epe_autoencoder": summarize(floor),
         "clips_beating_zero": int(sum(d < 0 for d in diff)),
+        "per_clip": [
+            {"index": i, "epe": a, "epe_zero_flow": z, "epe_autoencoder": f}
+            for i, a, z, f in zip(picked, epe, zero, floor)
+        ],
     }
 
     def fmt(s):
