@@ -134,7 +134,8 @@ def test_unavailable_metrics_are_notices_not_numbers(tmp_path):
     assert all(c["lpips"] is None for c in r["clips"])
     path = write_metrics(tmp_path / "run", r)
     md = (tmp_path / "run" / "metrics.md").read_text()
-    assert path.name == "metrics.json" and md.count("| unavailable |") == 7 and "t-interval" in md  # + GT-flow, AE
+    assert path.name == "metrics.json" and md.count("| unavailable |") == 4 and "t-interval" in md
+    assert md.count("| n/a |") == 3  # the ground-truth-flow and autoencoder diagnostics do not apply here
     assert markdown_table(r) == md
 
 

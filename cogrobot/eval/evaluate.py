@@ -47,6 +47,8 @@ METRIC_INFO = {
     "psnr_gt_flow": ("PSNR, video from ground-truth flow", "dB", "higher"),
     "ssim_gt_flow": ("SSIM, video from ground-truth flow", "", "higher"),
 }
+#: Diagnostics that only some runs have (a flow-to-video model, an autoencoder): "n/a" where absent.
+NOT_APPLICABLE_WHEN_ABSENT = ("psnr_autoencoder", "psnr_gt_flow", "ssim_gt_flow")
 PER_CLIP = (
     "psnr",
     "ssim",
@@ -175,9 +177,12 @@ class VideoEvaluator:
                     reason = "no autoencoder reconstruction given"
                 else:
                     reason = "no ground-truth flow given" if name == "epe_zero_flow" else self.flow_missing
-                if not all(v is None for v in vals):
+                partial = not all(v is None for v in vals)
+                if partial:
                     reason = f"missing for some clips: {reason}"
                 out[name] = {"available": False, "reason": reason}
+                if name in NOT_APPLICABLE_WHEN_ABSENT and not partial:
+                    out[name]["applicable"] = False  # e.g. ground-truth-flow scores of an SFT run: n/a, not missing
             else:
                 out[name] = {"available": True, **summarize(vals)}
         out["fvd"] = self._fvd()
@@ -236,7 +241,7 @@ def table_rows(result: dict[str, Any]) -> list[list[str]]:
         unit = f" ({e['unit']})" if e["unit"] else ""
         label = f"{e['label']}{unit} {arrow}"
         if not e["available"]:
-            rows.append([label, "unavailable", "", "", e["reason"]])
+            rows.append([label, "n/a" if e.get("applicable") is False else "unavailable", "", "", e["reason"]])
             continue
         ci = f"[{e['ci_low']:.3f}, {e['ci_high']:.3f}]" if e.get("ci_low") is not None else ""
         rows.append([label, format_value(e), ci, str(e["n"]), e.get("note", "")])
