@@ -230,13 +230,17 @@ def test_killed_prepare_resumes(prepared, tmp_path):
         f"from cogrobot.data.prepare import prepare_dataset\n"
         f"prepare_dataset({str(eps)!r}, {str(out)!r}, {CFG!r}, progress=False)\n"
     )
+
+    def finished_shards() -> int:  # shards renamed into place; not the hidden temp folders they are built in
+        return sum(1 for m in (out / "work").glob("*/meta.npz") if not m.parent.name.startswith("."))
+
     proc = subprocess.Popen([sys.executable, "-c", code])
     deadline = time.time() + 120
-    while not list((out / "work").glob("*/meta.npz")) and proc.poll() is None and time.time() < deadline:
+    while not finished_shards() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    done_before = len(list((out / "work").glob("*/meta.npz")))
+    done_before = finished_shards()
     if done_before == 4 and (out / "manifest.json").exists():
         pytest.skip("the run finished before it could be killed")
     assert not (out / "manifest.json").exists() and done_before >= 1
