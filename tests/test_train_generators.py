@@ -265,5 +265,5 @@ def test_eval_flow_scores_generated_flow_against_zero_flow(tmp_path, run, data):
     diff = r["epe"]["mean"] - r["epe_zero_flow"]["mean"]
     assert r["epe_minus_zero"]["mean"] == pytest.approx(diff, abs=1e-5)
     assert r["epe_autoencoder"]["n"] == len(val) and r["epe_autoencoder"]["mean"] >= 0
-    again = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--data", str(data), "--out", str(out)])
+    again = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--out", str(out)])  # data from the run
     assert again.exit_code == 0 and read_json(out)["epe"] == r["epe"]  # seeded: the same numbers

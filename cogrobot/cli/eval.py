@@ -170,7 +170,11 @@ def eval_table(evals, labels, out):
     help="Run with a text-to-flow model.",
 )
 @click.option(
-    "--data", "data_dir", required=True, type=click.Path(exists=True, file_okay=False), help="Prepared dataset."
+    "--data",
+    "data_dir",
+    default=None,
+    type=click.Path(exists=True, file_okay=False),
+    help="Prepared dataset (default: the one the run's text-to-flow model trained on).",
 )
 @click.option("--split", default="val", show_default=True, help="Split to score.")
 @click.option("--clips", default=0, show_default=True, type=click.IntRange(0), help="Clips, evenly spaced; 0 = all.")
@@ -201,6 +205,12 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
     gen, encoder = models["flow"], models["text_encoder"]
     if gen is None:
         raise ConfigError(f"{run_dir}: no text-to-flow model (train/text-to-flow/model)")
+    if data_dir is None:
+        from cogrobot.io import read_json
+
+        data_dir = read_json(Path(run_dir) / "train" / "text-to-flow" / "data.json")["data_dir"]
+        if not Path(data_dir).is_dir():
+            raise ConfigError(f"{run_dir}: its training data {data_dir} is gone; give --data")
     ds = PreparedDataset(data_dir, split)
     if len(ds) == 0:
         raise DataError(f"{data_dir}: split '{split}' has no clips")
