@@ -180,9 +180,8 @@ def eval_table(evals, labels, out):
 @click.option("--clips", default=0, show_default=True, type=click.IntRange(0), help="Clips, evenly spaced; 0 = all.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Sampling noise seed (clip i uses seed + i).")
 @click.option("--steps", default=10, show_default=True, type=click.IntRange(1), help="DDIM steps per flow video.")
-@click.option("--batch", default=8, show_default=True, type=click.IntRange(1), help="Clips sampled together.")
 @click.option("--out", default=None, type=click.Path(dir_okay=False), help="Write the result as JSON here too.")
-def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
+def eval_flow(run_dir, data_dir, split, clips, seed, steps, out):
     """End-point error of a run's generated flow against the ground truth, and against predicting zero flow.
 
     Prints per-metric mean ± std with a 95% t-interval, the paired difference EPE - zero-flow EPE
@@ -217,21 +216,19 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, batch, out):
     norm = load_normalizer(data_dir)
     picked = list(range(len(ds))) if not clips else sorted({int(round(x)) for x in np.linspace(0, len(ds) - 1, clips)})
     epe, zero, floor = [], [], []
-    for lo in range(0, len(picked), batch):
-        items = [ds[i] for i in picked[lo : lo + batch]]
-        first = torch.stack([it["first_frame"] for it in items])
-        tokens, mask = encoder.encode([it["instruction"] for it in items])
-        for k, it in enumerate(items):  # one noise seed per clip, independent of the batching
-            g = torch.Generator().manual_seed(seed + picked[lo + k])
-            video = gen.sample(first[k : k + 1], tokens[k : k + 1], mask[k : k + 1], steps=steps, generator=g)
-            mag = float(it["flow_max_mag"])
-            gt = torch.as_tensor(norm.decode(to_uint8(it["flow_video"][None]), mag))[None]
-            pred = torch.as_tensor(norm.decode(to_uint8(video), mag))[None]
-            epe.append(float(M.epe_per_clip(pred, gt)[0]))
-            zero.append(float(M.zero_flow_epe_per_clip(gt)[0]))
-            with torch.no_grad():  # the autoencoder's own error on this flow video: no generator gets below it
-                rec = gen.decode(gen.encode(it["flow_video"][None])).clamp(-1, 1)
-            floor.append(float(M.epe_per_clip(torch.as_tensor(norm.decode(to_uint8(rec), mag))[None], gt)[0]))
+    for i in picked:
+        it = ds[i]
+        tokens, mask = encoder.encode([it["instruction"]])
+        g = torch.Generator().manual_seed(seed + i)  # one noise seed per clip
+        video = gen.sample(it["first_frame"][None], tokens, mask, steps=steps, generator=g)
+        mag = float(it["flow_max_mag"])
+        gt = torch.as_tensor(norm.decode(to_uint8(it["flow_video"][None]), mag))[None]
+        pred = torch.as_tensor(norm.decode(to_uint8(video), mag))[None]
+        epe.append(float(M.epe_per_clip(pred, gt)[0]))
+        zero.append(float(M.zero_flow_epe_per_clip(gt)[0]))
+        with torch.no_grad():  # the autoencoder's own error on this flow video: no generator gets below it
+            rec = gen.decode(gen.encode(it["flow_video"][None])).clamp(-1, 1)
+        floor.append(float(M.epe_per_clip(torch.as_tensor(norm.decode(to_uint8(rec), mag))[None], gt)[0]))
     diff = [a - b for a, b in zip(epe, zero)]
     result = {
         "run": str(run_dir),
