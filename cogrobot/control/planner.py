@@ -22,6 +22,7 @@ import torch
 
 from cogrobot.core import Simulator, TextEncoder, VideoGenerator
 from cogrobot.data.clips import resize_frames
+from cogrobot.data.dataset import to_unit
 
 
 @dataclass
@@ -111,9 +112,10 @@ class VideoPlanner(Planner):
         _, h, w = self.video.video_shape
         x = _to_model(frame, (h, w), self.device)
         text, mask = self.text_encoder.encode([instruction])
-        cond = torch.from_numpy(np.ascontiguousarray(flow_video)).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
-        video = self.video.sample(x, text.to(self.device), mask.to(self.device), cond[None].to(self.device),
-                                  steps=self.steps, generator=self.generator)  # fmt: skip
+        cond = to_unit(flow_video)[None].to(self.device)  # the inverse of to_uint8, as the dataset reads clips
+        video = self.video.sample(
+            x, text.to(self.device), mask.to(self.device), cond, steps=self.steps, generator=self.generator
+        )
         return to_uint8(video)
 
 

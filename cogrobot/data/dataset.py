@@ -24,7 +24,7 @@ from cogrobot.core.errors import DataError
 from cogrobot.data.store import open_split, read_manifest
 
 
-def _to_unit(x: np.ndarray) -> torch.Tensor:
+def to_unit(x: np.ndarray) -> torch.Tensor:
     """(..., H, W, 3) uint8 -> (..., 3, H, W) float32 in [-1, 1]."""
     return torch.from_numpy(np.array(x)).movedim(-1, -3).float().div_(127.5).sub_(1.0)
 
@@ -57,9 +57,9 @@ class PreparedDataset(Dataset):
         a = self.arrays
         iid = int(a["instruction_id"][i])
         return {
-            "first_frame": _to_unit(a["first_frame"][i]),
-            "video": _to_unit(a["frames"][i]),
-            "flow_video": _to_unit(a["flow_video"][i]),
+            "first_frame": to_unit(a["first_frame"][i]),
+            "video": to_unit(a["frames"][i]),
+            "flow_video": to_unit(a["flow_video"][i]),
             "flow_max_mag": torch.tensor(float(a["max_mag"][i])),
             "instruction": self.instructions[iid],
             "instruction_id": iid,
