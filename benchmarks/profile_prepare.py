@@ -1,0 +1,201 @@
+"""Core time per clip of ``prepare_dataset`` (load-independent), against the bare estimator, plus a profile.
+
+Wall-clock rates (``bench_prepare.py``) need an idle machine; CPU time does not. This prints, for
+the same synthetic episodes as the benchmark:
+
+- ``bare``: process CPU time per clip of ``from_first`` alone (one torch and one OpenCV thread);
+- ``1w`` / ``2w``: CPU time per clip of a whole ``prepare_dataset`` run (this process and its
+  workers, ``getrusage`` SELF + CHILDREN), and ``o``, what it spends beyond the estimator;
+- the ratios those times predict on 2 idle cores: 1w/bare = d / (d + o) when one worker uses one
+  core (the helper thread can only make it better), 2w/1w = 2 (d + o1) / (d + o2) at most;
+- with ``--profile``, where that time goes: a cProfile (CPU-time clock) of a 1-worker run in which
+  the helper thread's work runs in line, grouped into stages, in ms per clip.
+
+    OMP_NUM_THREADS=1 nice -n 15 .venv/bin/python benchmarks/profile_prepare.py --profile
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import pstats
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPLAY = None
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_prepare import make_episodes  # noqa: E402
+
+
+def _cpu() -> float:
+    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+
+def bare_cpu(folder: Path, cfg, flow: dict, repeat: int) -> tuple[float, int]:
+    """CPU seconds per clip of the estimator alone on the clips prepare cuts (best of ``repeat``)."""
+    import cv2
+    import torch
+
+    from cogrobot.data.clips import clip_indices, clip_starts, resize_frames
+    from cogrobot.data.episodes import list_episodes, read_episode
+    from cogrobot.registry import get_registry
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    clips = []
+    for p in list_episodes(folder):
+        frames = resize_frames(read_episode(p).camera(), cfg.size)
+        for s in clip_starts(len(frames), cfg.num_frames, cfg.interval, cfg.stride):
+            clips.append(frames[clip_indices(s, cfg.num_frames, cfg.interval)])
+    spec = dict(flow)
+    est = get_registry().build("flow", spec.pop("type"), spec)
+    global REPLAY
+    REPLAY = est.from_first(clips[len(clips) // 2])
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.process_time()
+        for c in clips:
+            est.from_first(c)
+        best = min(best, time.process_time() - t0)
+    return best / len(clips), len(clips)
+
+
+class _Replay:
+    """A stand-in estimator that returns a copy of one real flow for every clip: prepare minus the estimator."""
+
+    def __init__(self, flow):
+        self.flow = flow
+
+    def from_first(self, frames):
+        return self.flow.copy()
+
+
+def pipeline_cpu(folder: Path, cfg, flow: dict, workers: int, repeat: int, replay=None) -> tuple[float, float]:
+    """(CPU seconds, wall seconds) per clip of a whole prepare run with ``workers`` (best CPU of ``repeat``).
+
+    ``replay`` (a flow array): the estimator is replaced by :class:`_Replay`, so the time is ``o`` alone.
+    """
+    from cogrobot.data import workers as mod
+
+    saved = mod._estimator
+    if replay is not None:
+        mod._estimator = lambda: _Replay(replay)  # forked workers inherit the patch
+    try:
+        return _pipeline_cpu(folder, cfg, flow, workers, repeat)
+    finally:
+        mod._estimator = saved
+
+
+def _pipeline_cpu(folder: Path, cfg, flow: dict, workers: int, repeat: int) -> tuple[float, float]:
+    from cogrobot.data.prepare import prepare_dataset
+
+    best = (float("inf"), 0.0)
+    for _ in range(repeat):
+        out = Path(tempfile.mkdtemp(prefix="prof-prepare-"))
+        try:
+            c0, t0 = _cpu(), time.perf_counter()
+            s = prepare_dataset(folder, out, cfg.model_copy(update={"workers": workers}), flow, progress=False)
+            c1, t1 = _cpu(), time.perf_counter()
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
+        n = sum(s["clips"].values()) + sum(s["filtered_low_motion"].values())
+        best = min(best, ((c1 - c0) / n, (t1 - t0) / n))
+    return best
+
+
+#: Stage -> substrings of cProfile's "file:line(function)" keys; the first match wins, the rest is "other".
+STAGES = {
+    "estimator (DIS calc + gray)": ["calc'", "cvtColor", "from_first", "flow_opencv"],
+    "read + inflate (h5py, zlib)": ["zlib", "read_direct_chunk", "h5py", "episodes.py", "importers.py"],
+    "resize": ["resize"],
+    "flow encode (video)": ["cartToPolar", "flowviz", "multiply", "take'", "numpy.ufunc' objects>", "minimum"],
+    "hash (inputs + rows)": ["sha256", "blake2", "sha1", "hexdigest", "update' of '_hashlib", "hash_files"],
+    "motion / magnitude / int16": ["percentile", "partition", "motion_of", "flow_magnitude", "rint", "sqrt"],
+    "write (npy, npz, mmap)": ["write'", "savez", "save'", "format.py", "memmap", "zipfile", "npyio", "truncate"],
+}
+
+
+def profile(folder: Path, cfg, flow: dict, n_clips: int) -> None:
+    """cProfile (CPU clock) of a 1-worker prepare with the helper thread's work done in line."""
+    from cogrobot.data import prepare, workers
+
+    def inline(stage, tasks):
+        for t in tasks:
+            yield stage(t)
+
+    saved = workers._ahead
+    workers._ahead = inline
+    out = Path(tempfile.mkdtemp(prefix="prof-prepare-"))
+    prof = cProfile.Profile(time.process_time)
+    try:
+        prepare.prepare_dataset(folder, out, cfg.model_copy(update={"workers": 1}), flow, progress=False)  # warm
+        shutil.rmtree(out)
+        prof.enable()
+        prepare.prepare_dataset(folder, out, cfg.model_copy(update={"workers": 1}), flow, progress=False)
+        prof.disable()
+    finally:
+        workers._ahead = saved
+        shutil.rmtree(out, ignore_errors=True)
+    stats = pstats.Stats(prof).stats
+    groups: dict[str, float] = {}
+    rows = []
+    for (file, line, func), (_, _, tottime, _, _) in stats.items():
+        key = f"{file}:{line}({func})"
+        stage = next((s for s, pats in STAGES.items() if any(p in key for p in pats)), "other")
+        groups[stage] = groups.get(stage, 0.0) + tottime
+        rows.append((tottime, key))
+    total = sum(groups.values())
+    print(f"\nprofile of a 1-worker run, ms CPU per clip ({n_clips} clips; cProfile adds a little to Python code)")
+    for stage, t in sorted(groups.items(), key=lambda kv: -kv[1]):
+        print(f"  {stage:<32}{1e3 * t / n_clips:>7.2f}")
+    print(f"  {'total':<32}{1e3 * total / n_clips:>7.2f}")
+    print("top functions (ms per clip):")
+    for t, key in sorted(rows, reverse=True)[:25]:
+        print(f"  {1e3 * t / n_clips:>7.3f}  {key[-110:]}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--repeat", type=int, default=3, help="runs per measurement (the lowest CPU time counts)")
+    ap.add_argument("--profile", action="store_true", help="also print a per-stage profile")
+    args = ap.parse_args()
+    from cogrobot.data.config import DataConfig
+
+    cfg = DataConfig(size=args.size, val_fraction=0.0, min_motion=0.0)
+    flow = {"type": "dis"}
+    tmp = Path(tempfile.mkdtemp(prefix="prof-eps-"))
+    try:
+        make_episodes(tmp, args.episodes, 61, args.size * 2)
+        d, n = bare_cpu(tmp, cfg, flow, args.repeat)
+        one, one_wall = pipeline_cpu(tmp, cfg, flow, 1, args.repeat)
+        two, two_wall = pipeline_cpu(tmp, cfg, flow, 2, args.repeat)
+        print(f"dis {n} clips, ms CPU per clip: bare d {1e3 * d:.2f}  1w {1e3 * one:.2f} (o {1e3 * (one - d):.2f})  ")
+        print(f"  2w {1e3 * two:.2f} (o {1e3 * (two - d):.2f});  wall ms per clip (load-dependent): ", end="")
+        print(f"1w {1e3 * one_wall:.2f}  2w {1e3 * two_wall:.2f}")
+        print(
+            f"CPU-time ratios: 1w/bare = d/(d+o1) {d / one:.2f} (target >= 0.85);  "
+            f"2w/1w on 2 idle cores <= 2 (d+o1)/(d+o2) {2 * one / two:.2f} (target >= 1.7)"
+        )
+        print(f"  2w/bare <= 2d/(d+o2) {2 * d / two:.2f} (both targets need >= 0.85 x 1.7 = 1.445)")
+        o1, _ = pipeline_cpu(tmp, cfg, flow, 1, args.repeat, REPLAY)
+        o2, _ = pipeline_cpu(tmp, cfg, flow, 2, args.repeat, REPLAY)
+        print(f"o measured directly (estimator replaced by a replay of one flow): 1w {1e3 * o1:.2f}  2w {1e3 * o2:.2f}")
+        print(
+            f"  predicted: 1w/bare >= d/(d+o1) {d / (d + o1):.2f}, 2w/bare <= 2d/(d+o2) {2 * d / (d + o2):.2f}, "
+            f"2w/1w <= 2(d+o1)/(d+o2) {2 * (d + o1) / (d + o2):.2f}"
+        )
+        if args.profile:
+            profile(tmp, cfg, flow, n)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
