@@ -265,5 +265,16 @@ def test_eval_flow_scores_generated_flow_against_zero_flow(tmp_path, run, data):
     diff = r["epe"]["mean"] - r["epe_zero_flow"]["mean"]
     assert r["epe_minus_zero"]["mean"] == pytest.approx(diff, abs=1e-5)
     assert r["epe_autoencoder"]["n"] == len(val) and r["epe_autoencoder"]["mean"] >= 0
-    again = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--out", str(out)])  # data from the run
-    assert again.exit_code == 0 and read_json(out)["epe"] == r["epe"]  # seeded: the same numbers
+    first = r["per_clip"][0]
+    assert (first["episode"], first["start"]) == (val[0]["episode"], int(val[0]["start"]))
+    pv = tmp_path / "pv" / "flow.png"
+    again = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--out", str(out), "--preview", str(pv)])
+    assert again.exit_code == 0 and read_json(out)["epe"] == r["epe"]  # data from the run; seeded: the same numbers
+    import imageio.v3 as iio
+
+    grid, gif = iio.imread(pv), iio.imread(pv.with_suffix(".gif"), index=None)
+    frames, size = val[0]["video"].shape[0], val[0]["video"].shape[-1]
+    assert grid.shape[0] > 3 * min(4, len(val)) * 2 * size  # three rows per clip, enlarged twice
+    assert gif.shape[0] == frames  # one GIF frame per clip frame
+    bad = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--preview", str(tmp_path / "x.jpg")])
+    assert bad.exit_code != 0 and "give a .png or .gif" in bad.output

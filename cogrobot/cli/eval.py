@@ -181,7 +181,16 @@ def eval_table(evals, labels, out):
 @click.option("--seed", default=0, show_default=True, type=int, help="Sampling noise seed (clip i uses seed + i).")
 @click.option("--steps", default=10, show_default=True, type=click.IntRange(1), help="DDIM steps per flow video.")
 @click.option("--out", default=None, type=click.Path(dir_okay=False), help="Write the result as JSON here too.")
-def eval_flow(run_dir, data_dir, split, clips, seed, steps, out):
+@click.option(
+    "--preview",
+    default=None,
+    type=click.Path(dir_okay=False),
+    help="Also write a .png grid and a .gif beside it: per clip, its RGB frames, ground-truth and generated flow.",
+)
+@click.option(
+    "--preview-clips", default=4, show_default=True, type=click.IntRange(1), help="Clips in the preview, evenly spaced."
+)
+def eval_flow(run_dir, data_dir, split, clips, seed, steps, out, preview, preview_clips):
     """End-point error of a run's generated flow against the ground truth, and against predicting zero flow.
 
     Prints per-metric mean ± std with a 95% t-interval, the paired difference EPE - zero-flow EPE
@@ -215,7 +224,11 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out):
         raise DataError(f"{data_dir}: split '{split}' has no clips")
     norm = load_normalizer(data_dir)
     picked = list(range(len(ds))) if not clips else sorted({int(round(x)) for x in np.linspace(0, len(ds) - 1, clips)})
-    epe, zero, floor = [], [], []
+    if preview and Path(preview).suffix.lower() not in (".png", ".gif"):
+        raise ConfigError(f"--preview {preview}: give a .png or .gif file")
+    shown = {picked[int(round(x))] for x in np.linspace(0, len(picked) - 1, min(preview_clips, len(picked)))}
+    panels = []  # (index, RGB clip, ground-truth flow video, generated flow video), uint8 (F, H, W, 3)
+    epe, zero, floor, where = [], [], [], []
     for i in picked:
         it = ds[i]
         tokens, mask = encoder.encode([it["instruction"]])
@@ -229,6 +242,9 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out):
         with torch.no_grad():  # the autoencoder's own error on this flow video: no generator gets below it
             rec = gen.decode(gen.encode(it["flow_video"][None])).clamp(-1, 1)
         floor.append(float(M.epe_per_clip(torch.as_tensor(norm.decode(to_uint8(rec), mag))[None], gt)[0]))
+        where.append((str(it["episode"]), int(it["start"])))
+        if preview and i in shown:
+            panels.append((i, to_uint8(it["video"][None]), to_uint8(it["flow_video"][None]), to_uint8(video)))
     diff = [a - b for a, b in zip(epe, zero)]
     result = {
         "run": str(run_dir),
@@ -243,8 +259,8 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out):
         "epe_autoencoder": summarize(floor),
         "clips_beating_zero": int(sum(d < 0 for d in diff)),
         "per_clip": [
-            {"index": i, "epe": a, "epe_zero_flow": z, "epe_autoencoder": f}
-            for i, a, z, f in zip(picked, epe, zero, floor)
+            {"index": i, "episode": e, "start": t, "epe": a, "epe_zero_flow": z, "epe_autoencoder": f}
+            for i, (e, t), a, z, f in zip(picked, where, epe, zero, floor)
         ],
     }
 
@@ -260,3 +276,48 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out):
     click.echo(f"clips where the model beats zero flow: {result['clips_beating_zero']} / {len(picked)}")
     if out:
         write_json(out, result)
+    if preview:
+        grid, gif = _write_flow_preview(Path(preview), panels, result["per_clip"])
+        click.echo(f"preview: {grid} and {gif} (rows per clip: RGB, ground-truth flow, generated flow)")
+
+
+def _write_flow_preview(path: Path, panels, per_clip, columns: int = 5, scale: int = 2) -> tuple[Path, Path]:
+    """A .png grid (``columns`` evenly spaced frames) and a .gif of every frame, three rows per clip."""
+    import numpy as np
+
+    from cogrobot.eval.animate import gif_bytes, tile_images
+    from cogrobot.io import write_bytes
+
+    scores = {r["index"]: r for r in per_clip}
+    frames = panels[0][1].shape[0]
+    cols = np.linspace(0, frames - 1, min(columns, frames)).round().astype(int)
+    rows = [[v[c] for c in cols] for _, *videos in panels for v in videos]
+    grid_path, gif_path = path.with_suffix(".png"), path.with_suffix(".gif")
+    labels = [
+        f"clip {i} ({scores[i]['episode']} from frame {scores[i]['start']}): EPE {scores[i]['epe']:.2f} px, "
+        f"zero flow {scores[i]['epe_zero_flow']:.2f} px"
+        for i, *_ in panels
+    ]
+    write_bytes(grid_path, _png(tile_images(rows, scale=scale), labels))
+    # one GIF frame: clips side by side, rows RGB / ground-truth flow / generated flow, all at frame t
+    anim = [tile_images([[p[1 + k][t] for p in panels] for k in range(3)], scale=scale) for t in range(frames)]
+    anim = np.stack(anim)
+    write_bytes(gif_path, gif_bytes(anim))
+    return grid_path, gif_path
+
+
+def _png(image, captions: list[str]) -> bytes:
+    """The grid with one caption line per clip under it, as PNG bytes."""
+    import io
+
+    from PIL import Image, ImageDraw
+
+    line = 12
+    img = Image.new("RGB", (image.shape[1], image.shape[0] + line * len(captions) + 4), (255, 255, 255))
+    img.paste(Image.fromarray(image), (0, 0))
+    draw = ImageDraw.Draw(img)
+    for k, text in enumerate(captions):
+        draw.text((4, image.shape[0] + 2 + k * line), text, fill=(0, 0, 0))
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    return buf.getvalue()

@@ -8,6 +8,7 @@ import numpy as np
 
 from cogrobot.core.errors import DataError
 from cogrobot.data.store import open_split, read_manifest
+from cogrobot.eval.animate import tile_images
 
 
 def _pick(n_total: int, n: int, seed: int) -> np.ndarray:
@@ -32,17 +33,10 @@ def preview_dataset(
         raise DataError(f"{root}: split '{split}' has no clips to preview")
     idx = _pick(n, clips, seed)
     frames, flows = np.asarray(a["frames"][idx]), np.asarray(a["flow_video"][idx])  # (k, F, S, S, 3)
-    k, f, s = frames.shape[:3]
-    pad = 2
+    k, f = frames.shape[:2]
 
     def tile(rows):  # list of rows, each a list of (S, S, 3) images -> one image with white gaps
-        h, w = len(rows) * (s + pad) + pad, len(rows[0]) * (s + pad) + pad
-        img = np.full((h, w, 3), 255, np.uint8)
-        for r, row in enumerate(rows):
-            for c, im in enumerate(row):
-                y, x = pad + r * (s + pad), pad + c * (s + pad)
-                img[y : y + s, x : x + s] = im
-        return img.repeat(scale, 0).repeat(scale, 1)
+        return tile_images(rows, scale=scale)
 
     cols = np.linspace(0, f - 1, min(columns, f)).round().astype(int)
     grid = tile([row for i in range(k) for row in ([frames[i, c] for c in cols], [flows[i, c] for c in cols])])
