@@ -352,6 +352,12 @@ plugins:
       type: float
       default: 0.0001
       description: Weight of the KL term in the autoencoder loss.
+    first_frame_pixels:
+      type: bool
+      default: false
+      description: Also give the denoiser the first frame's pixels (space-to-depth onto the latent grid,
+        3 * spatial_compression^2 more input channels on every latent frame) beside its InP latent, so
+        detail a small autoencoder blurs away (a gripper, a thin arm) still conditions the motion.
     autoencoder_path:
       type: str | None
       default: null

@@ -90,15 +90,22 @@ def _train_fingerprint(task: str, config) -> str:
 def _autoencoder_fingerprint(config) -> str:
     """The autoencoder's inputs: its training settings and the generator fields it is built from.
 
-    The diffusion fields (schedule, prediction type, ...) and the denoiser's size fields do not
-    change the autoencoder, so changing them reuses the trained one.
+    The diffusion fields (schedule, prediction type, ...) and the denoiser-only fields (width, depth,
+    first_frame_pixels, ...) do not change the autoencoder, so changing them reuses the trained one.
     """
     import hashlib
     import json
 
     from cogrobot.models.latent_diffusion import DiffusionConfig
 
-    denoiser_only = set(DiffusionConfig.model_fields) | {"hidden_size", "depth", "heads", "mlp_ratio", "patch_size"}
+    denoiser_only = set(DiffusionConfig.model_fields) | {
+        "hidden_size",
+        "depth",
+        "heads",
+        "mlp_ratio",
+        "patch_size",
+        "first_frame_pixels",
+    }
     gen = config.generator
     params = {k: v for k, v in (gen.params or {}).items() if k not in denoiser_only} if gen is not None else {}
     text = json.dumps({"type": gen.type if gen else None, "params": params}, sort_keys=True, default=str)

@@ -59,6 +59,34 @@ def test_first_frame_enters_the_inp_way():
     torch.testing.assert_close(latent[:, :, 0], g.encode(video)[:, :, 0])
 
 
+def test_first_frame_pixels_add_the_frame_space_to_depth_on_every_latent_frame():
+    from cogrobot.train.latents import cache_key
+
+    off, on = gen().eval(), gen(first_frame_pixels=True).eval()
+    on.autoencoder.load_state_dict(off.autoencoder.state_dict())
+    f, h, w = on.video_shape
+    s = on.config.spatial_compression
+    frame = torch.rand(2, 3, h, w) * 2 - 1
+    cond = on.first_frame_condition(frame)
+    base = off.first_frame_condition(frame)
+    assert cond.shape == (2, base.shape[1] + 3 * s * s, *base.shape[2:])
+    torch.testing.assert_close(cond[:, : base.shape[1]], base)  # the InP part is unchanged
+    for k in range(cond.shape[2]):  # the frame itself, s x s blocks stacked on channels, on each latent frame
+        torch.testing.assert_close(cond[:, base.shape[1] :, k], torch.nn.functional.pixel_unshuffle(frame, s))
+    assert on.dit.in_channels == off.dit.in_channels + 3 * s * s
+    # one pixel of the frame changes the condition (a latent can blur it away; the pixels cannot)
+    poked = frame.clone()
+    poked[0, 1, 5, 7] += 0.5
+    assert not torch.equal(on.first_frame_condition(poked), cond)
+    # the latent cache keeps the two kinds of first-frame latents apart, though the autoencoder is the same
+    assert cache_key(on, "h", "train") != cache_key(off, "h", "train")
+    v = frame[:, None].expand(-1, f, -1, -1, -1)
+    batch = VideoBatch(frame, v.contiguous(), torch.randn(2, 3, 8), torch.ones(2, 3, dtype=torch.bool))
+    assert torch.isfinite(on.train().loss(batch))
+    out = on.eval().sample(frame, batch.text, batch.text_mask, steps=2, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (2, f, 3, h, w)
+
+
 def _perturb(module, seed=0):
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Literal
 
 import torch
+import torch.nn.functional as F
 from pydantic import Field, model_validator
 
 from cogrobot.core.errors import ConfigError, DataError
@@ -52,6 +53,14 @@ class DitSmall(LatentDiffusionGenerator):
             None, ge=4, description=("Width of the autoencoder's first level; empty = from the size preset.")
         )
         kl_weight: float = Field(1e-4, ge=0, description="Weight of the KL term in the autoencoder loss.")
+        first_frame_pixels: bool = Field(
+            False,
+            description=(
+                "Also give the denoiser the first frame's pixels (space-to-depth onto the latent grid, "
+                "3 * spatial_compression^2 more input channels on every latent frame) beside its InP latent, "
+                "so detail a small autoencoder blurs away (a gripper, a thin arm) still conditions the motion."
+            ),
+        )
         autoencoder_path: str | None = Field(
             None,
             description=(
@@ -79,8 +88,9 @@ class DitSmall(LatentDiffusionGenerator):
         )
         c = cfg.latent_channels
         added = conditioner.added_channels if conditioner is not None else 0
+        pixels = 3 * cfg.spatial_compression**2 if cfg.first_frame_pixels else 0
         self.dit = VideoDiT(
-            c + added + 1 + c,
+            c + added + 1 + c + pixels,
             c,
             self.latent_shape[1:],
             text_dim,
@@ -107,6 +117,24 @@ class DitSmall(LatentDiffusionGenerator):
     def latent_shape(self) -> tuple[int, int, int, int]:
         cfg, s = self.config, self.config.spatial_compression
         return cfg.latent_channels, CausalVideoAutoencoder.latent_frames(cfg.frames), cfg.height // s, cfg.width // s
+
+    @property
+    def condition_tag(self) -> str:
+        """What besides the autoencoder shapes :meth:`first_frame_condition` (keys the latent cache)."""
+        return "first_frame_pixels" if self.config.first_frame_pixels else ""
+
+    @torch.no_grad()
+    def first_frame_condition(self, first_frame: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) -> (B, 1 + C [+ 3 s^2], F', h, w): the InP condition, then the pixels if configured.
+
+        With ``first_frame_pixels`` the frame is rearranged space-to-depth (``pixel_unshuffle`` by the
+        autoencoder's spatial compression s) onto the latent grid and repeated on every latent frame.
+        """
+        cond = super().first_frame_condition(first_frame)
+        if not self.config.first_frame_pixels:
+            return cond
+        pix = F.pixel_unshuffle(first_frame.to(cond.dtype), self.config.spatial_compression)  # (B, 3 s^2, h, w)
+        return torch.cat([cond, pix[:, :, None].expand(-1, -1, cond.shape[2], -1, -1)], dim=1)
 
     def encode(self, video: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
