@@ -57,7 +57,13 @@ def cache_key(generator, content_hash: str, split: str) -> str:
 
 @torch.no_grad()
 def encode_split(
-    generator, clips: Dataset, kinds: tuple[str, ...], *, batch_size: int = 16, log: Callable[[str], None] = print
+    generator,
+    clips: Dataset,
+    kinds: tuple[str, ...],
+    *,
+    batch_size: int = 16,
+    log: Callable[[str], None] = print,
+    progress: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Encode every clip of ``clips`` -> ``{kind: (N, ...) float32}`` for the requested kinds."""
     from tqdm import tqdm
@@ -66,7 +72,7 @@ def encode_split(
     out: dict[str, list[torch.Tensor]] = {k: [] for k in kinds}
     n = len(clips)
     t0 = time.perf_counter()
-    for lo in tqdm(range(0, n, batch_size), desc="encode latents", unit="batch", leave=False):
+    for lo in tqdm(range(0, n, batch_size), desc="encode latents", unit="batch", leave=False, disable=not progress):
         items = [clips[i] for i in range(lo, min(n, lo + batch_size))]
         for kind in kinds:
             x = torch.stack([it[kind] for it in items])
@@ -85,6 +91,7 @@ def cached_latents(
     content_hash: str,
     split: str = "train",
     log: Callable[[str], None] = print,
+    progress: bool = True,
 ) -> dict[str, torch.Tensor]:
     """The split's latents of ``kinds``, from ``cache_root`` when there, else encoded and written there."""
     from safetensors.torch import load_file, save_file
@@ -98,7 +105,7 @@ def cached_latents(
     if not missing:
         log(f"latents reused from {folder}")
         return have
-    new = encode_split(generator, clips, missing, log=log)
+    new = encode_split(generator, clips, missing, log=log, progress=progress)
     folder.mkdir(parents=True, exist_ok=True)
     for kind, z in new.items():
         with atomic_path(folder / f"{kind}.safetensors") as tmp:

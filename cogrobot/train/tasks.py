@@ -190,7 +190,7 @@ def build_task(task: str, config: RunConfig, run_dir: str | Path, data_dir: str 
     collate = VideoCollate(task, TextTable(encoder, clips.instructions))
     items = clips
     if tcfg.cache_latents and getattr(gen, "_ae_frozen", False):
-        items = _latent_clips(task, gen, clips, data_dir, run_dir)
+        items = _latent_clips(task, gen, clips, data_dir, run_dir, progress=tcfg.progress)
     loader = IndexedLoaderFactory(
         items, tcfg.batch_size, seed=config.seed, collate=collate, num_workers=tcfg.num_workers
     )
@@ -203,14 +203,14 @@ def latent_cache_root(run_dir: str | Path) -> Path:
     return (ae.resolve() / "latents") if ae.is_dir() else Path(run_dir) / "train" / "latents"
 
 
-def _latent_clips(task: str, gen, clips, data_dir, run_dir) -> Dataset:
+def _latent_clips(task: str, gen, clips, data_dir, run_dir, progress: bool = True) -> Dataset:
     """The split as pre-encoded latents; under torchrun rank 0 encodes while the others wait, then all read."""
     from cogrobot.data.store import read_manifest
     from cogrobot.train.latents import TASK_KINDS, LatentClips, cached_latents
     from cogrobot.train.loop import dist_info, init_distributed
 
     content_hash = read_manifest(data_dir).get("content_hash") or ""
-    kw = dict(cache_root=latent_cache_root(run_dir), content_hash=content_hash, split="train")
+    kw = dict(cache_root=latent_cache_root(run_dir), content_hash=content_hash, split="train", progress=progress)
     rank, world, _ = dist_info()
     if world > 1:
         init_distributed()
