@@ -74,6 +74,10 @@ class _Replay:
     def from_first(self, frames):
         return self.flow.copy()
 
+    def clips_from_first(self, frames, clips):
+        for _ in clips:
+            yield self.flow.copy()
+
 
 def pipeline_cpu(folder: Path, cfg, flow: dict, workers: int, repeat: int, replay=None) -> tuple[float, float]:
     """(CPU seconds, wall seconds) per clip of a whole prepare run with ``workers`` (best CPU of ``repeat``).
@@ -118,6 +122,44 @@ STAGES = {
     "motion / magnitude / int16": ["percentile", "partition", "motion_of", "flow_magnitude", "rint", "sqrt"],
     "write (npy, npz, mmap)": ["write'", "savez", "save'", "format.py", "memmap", "zipfile", "npyio", "truncate"],
 }
+
+
+def stage_times(folder: Path, cfg, flow: dict, n_clips: int, workers: int, replay) -> None:
+    """CPU time (thread clock, no profiler) of each part of each stage, and of the rest of prepare, in ms per clip."""
+    import threading
+
+    from cogrobot.data import workers as mod
+
+    spent: dict[str, float] = {}
+    lock = threading.Lock()
+
+    def timed(name, fn):
+        def wrapper(*a):
+            t0 = time.thread_time()
+            try:
+                return fn(*a)
+            finally:
+                with lock:
+                    spent[name] = spent.get(name, 0.0) + time.thread_time() - t0
+
+        return wrapper
+
+    saved = {}
+    for label, stage in (("stage 1", mod.flow_task), ("stage 2", mod.write_task)):
+        saved[label] = (stage.load, stage.run, stage.finish)
+        stage.load = timed(f"{label} load", stage.load)
+        stage.run = timed(f"{label} run", stage.run)
+        stage.finish = timed(f"{label} finish", stage.finish)
+    try:
+        total, _ = pipeline_cpu(folder, cfg, flow, workers, 1, replay)
+    finally:
+        for label, stage in (("stage 1", mod.flow_task), ("stage 2", mod.write_task)):
+            stage.load, stage.run, stage.finish = saved[label]
+    print(f"\nCPU ms per clip by stage part, {workers} worker(s), estimator replaced by a replay (thread clock)")
+    for name, t in spent.items():
+        print(f"  {name:<32}{1e3 * t / n_clips:>7.2f}")
+    print(f"  {'rest of prepare (main thread)':<32}{1e3 * (total - sum(spent.values()) / n_clips):>7.2f}")
+    print(f"  {'total o':<32}{1e3 * total:>7.2f}")
 
 
 def profile(folder: Path, cfg, flow: dict, n_clips: int) -> None:
@@ -192,6 +234,8 @@ def main() -> None:
             f"2w/1w <= 2(d+o1)/(d+o2) {2 * (d + o1) / (d + o2):.2f}"
         )
         if args.profile:
+            for w in (1, 2):
+                stage_times(tmp, cfg, flow, n, w, REPLAY)
             profile(tmp, cfg, flow, n)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

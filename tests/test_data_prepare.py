@@ -82,7 +82,7 @@ def test_reuse_and_resume(prepared, tmp_path):
     prepare_dataset(eps, fresh, CFG, progress=False)
     (fresh / "manifest.json").unlink()
     shards = sorted(p for p in (fresh / "work").iterdir() if not p.name.startswith("."))
-    assert len(shards) == 4 and all((s / "meta.npz").is_file() for s in shards)
+    assert len(shards) == 4 and all((s / "meta.json").is_file() for s in shards)
     for s in shards[:2]:
         shutil.rmtree(s)
     resumed = prepare_dataset(eps, fresh, CFG, progress=False)
@@ -232,7 +232,7 @@ def test_killed_prepare_resumes(prepared, tmp_path):
     )
 
     def finished_shards() -> int:  # shards renamed into place; not the hidden temp folders they are built in
-        return sum(1 for m in (out / "work").glob("*/meta.npz") if not m.parent.name.startswith("."))
+        return sum(1 for m in (out / "work").glob("*/meta.json") if not m.parent.name.startswith("."))
 
     proc = subprocess.Popen([sys.executable, "-c", code])
     deadline = time.time() + 120

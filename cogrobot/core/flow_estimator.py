@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 
@@ -29,3 +30,13 @@ class FlowEstimator(Component, ABC):
         """(F, H, W, 3) uint8 clip -> (F-1, H, W, 2): flow from frame 0 to each frame 1..F-1."""
         src = np.broadcast_to(frames[:1], frames[1:].shape)
         return self.estimate(np.ascontiguousarray(src), frames[1:])
+
+    def clips_from_first(self, frames: np.ndarray, clips: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
+        """``from_first(frames[idx])`` for each (F,) index array ``idx`` in ``clips``, in order, one at a time.
+
+        ``frames`` (T, H, W, 3) are an episode's frames and the clips share many of them: an estimator
+        may do its per-frame work once per frame instead of once per clip (DIS converts each frame to
+        grey once). The flows must be exactly those of :meth:`from_first`.
+        """
+        for idx in clips:
+            yield self.from_first(frames[idx])

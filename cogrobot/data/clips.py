@@ -67,14 +67,24 @@ def flow_magnitude(flow: np.ndarray) -> np.ndarray:
     return np.sqrt(u * u + v * v)  # several times faster than np.hypot; flows in pixels cannot overflow
 
 
-def motion_of(flow: np.ndarray | None = None, magnitude: np.ndarray | None = None) -> float:
+def motion_of(flow: np.ndarray | None = None, magnitude: np.ndarray | None = None, reach=None) -> float:
     """How much a clip moves: the 95th percentile over pixels of the largest |f_{0->i}| each pixel reaches.
 
-    flow: (F - 1, H, W, 2), or its ``magnitude`` (F - 1, H, W). A percentile, not a mean, so a small
-    moving arm in a still scene counts; the largest over frames, so a motion that returns counts too.
+    flow: (F - 1, H, W, 2), or its ``magnitude`` (F - 1, H, W), or ``reach`` (H * W,), the largest
+    magnitude of each pixel. A percentile, not a mean, so a small moving arm in a still scene counts;
+    the largest over frames, so a motion that returns counts too. The percentile interpolates
+    linearly between the two nearest ranks, as ``np.percentile`` does, from a partial sort.
     """
-    mag = flow_magnitude(flow) if magnitude is None else magnitude
-    return float(np.percentile(mag.max(0), 95))
+    if reach is None:
+        mag = flow_magnitude(flow) if magnitude is None else magnitude
+        reach = mag.max(0)
+    r = np.asarray(reach).reshape(-1)
+    q = 0.95 * (r.size - 1)
+    lo = int(q)
+    hi = min(lo + 1, r.size - 1)
+    part = np.partition(r, (lo, hi))
+    a, b = float(part[lo]), float(part[hi])
+    return a + (b - a) * (q - lo)
 
 
 def check_length(length: int, span: int, source: str) -> None:

@@ -118,35 +118,69 @@ def flow_to_video(flow: np.ndarray, max_mag: float, gamma: float = DEFAULT_GAMMA
     return out
 
 
-def encode_flow_video(flow: np.ndarray, max_mag: float, gamma: float, out: np.ndarray, unit: float = 1.0) -> None:
-    """:func:`flow_to_video` of (N, H, W, 2) ``flow`` in ``unit`` pixels (e.g. int16 in 1/32 px) into ``out``.
+#: Table entries per radian: the wheel index of a flow direction is ``round(angle * _PER_RAD)``.
+_PER_RAD = NCOLS * _LUT_STEPS / (2 * math.pi)
 
-    ``out`` is a C-contiguous (N + 1, H, W, 3) uint8 array (a row of a memory-mapped split, say); one
-    pass per channel, no (N, H, W, 3) float temporaries.
+
+def flow_polar(flow: np.ndarray, unit: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(N, H, W, 2) flow in ``unit`` pixels -> magnitude (N, H, W) float32 px and wheel index (N, H, W) uint16.
+
+    The two things :func:`encode_polar_video` needs, which do not depend on ``max_mag``: prepare
+    computes them once per clip (the magnitude also gives the clip's motion) and stores them.
     """
     import cv2
 
     n, h, w, _ = flow.shape
-    u = flow[..., 0].astype(np.float32).reshape(n * h, w)  # contiguous copies, as OpenCV wants them
-    v = flow[..., 1].astype(np.float32).reshape(n * h, w)
-    sat, angle = cv2.cartToPolar(u, v)  # angle of (u, v) in [0, 2 pi) = atan2(-v, -u) + pi: the wheel position
-    index = cv2.multiply(angle, NCOLS * _LUT_STEPS / (2 * math.pi), dtype=cv2.CV_32S).astype(np.intp)  # rounded
-    sat *= unit / max(float(max_mag), 1e-8)
-    np.minimum(sat, 1, out=sat)
-    if gamma == 0.5:
-        np.sqrt(sat, out=sat)
-    elif gamma != 1:
-        np.power(sat, gamma, out=sat)
+    f = np.ascontiguousarray(flow, dtype=np.float32).reshape(n * h, w, 2)
+    u, v = cv2.extractChannel(f, 0), cv2.extractChannel(f, 1)
+    mag, angle = cv2.cartToPolar(u, v)  # angle of (u, v) in [0, 2 pi) = atan2(-v, -u) + pi: the wheel position
+    if unit != 1:
+        mag *= unit
+    angle *= _PER_RAD
+    angle += 0.5  # the cast below truncates: this rounds
+    return mag.reshape(n, h, w), angle.astype(np.uint16).reshape(n, h, w)
+
+
+def encode_polar_video(
+    mag: np.ndarray, wheel: np.ndarray, max_mag: float, gamma: float, out: np.ndarray, unit: float = 1.0
+) -> None:
+    """The flow video of :func:`flow_polar`'s (N, H, W) ``mag`` and ``wheel`` into ``out`` (N + 1, H, W, 3) uint8.
+
+    ``mag`` is in ``unit`` pixels (float, or e.g. uint16 in 1/64 px). ``out`` is C-contiguous (a reused
+    buffer, or a row of a memory-mapped split); each channel is one table look-up and two float
+    passes on contiguous planes, merged into RGB by OpenCV.
+    """
+    import cv2
+
     if not out.flags.c_contiguous:
         raise ValueError("encode_flow_video needs a C-contiguous out array")
-    out[0] = 255
-    rows = out[1:].reshape(n * h, w, 3)  # a view, since out is contiguous
-    fade = np.empty_like(sat)
+    n, h, w = mag.shape
+    sat = np.multiply(mag.reshape(n * h, w), unit / max(float(max_mag), 1e-8), dtype=np.float32)
+    cv2.min(sat, 1.0, dst=sat)
+    if gamma == 0.5:
+        cv2.sqrt(sat, dst=sat)
+    elif gamma != 1:
+        np.power(sat, gamma, out=sat)
+    sat = sat.reshape(-1)
+    index = wheel.reshape(-1).astype(np.intp)  # once, not once per channel inside np.take
+    planes = np.empty((3, sat.size), np.float32)
     for c in range(3):
-        np.take(_FADE[c], index, out=fade, mode="clip")  # intp indices, "clip": no conversion, no buffering
-        fade *= sat
-        np.subtract(255.5, fade, out=fade)  # 255 - sat * (255 - colour), + 0.5 so the cast below rounds
-        rows[..., c] = fade
+        np.take(_FADE[c], index, out=planes[c], mode="clip")  # intp indices, "clip": no conversion, no buffering
+    planes *= sat
+    np.subtract(255.5, planes, out=planes)  # 255 - sat * (255 - colour), + 0.5 so the cast below rounds
+    rgb = planes.astype(np.uint8)
+    out[0] = 255
+    cv2.merge([rgb[c].reshape(n * h, w) for c in range(3)], dst=out[1:].reshape(n * h, w, 3))
+
+
+def encode_flow_video(flow: np.ndarray, max_mag: float, gamma: float, out: np.ndarray, unit: float = 1.0) -> None:
+    """:func:`flow_to_video` of (N, H, W, 2) ``flow`` in ``unit`` pixels (e.g. int16 in 1/32 px) into ``out``.
+
+    ``out`` is a C-contiguous (N + 1, H, W, 3) uint8 array (a row of a memory-mapped split, say).
+    """
+    if not out.flags.c_contiguous:
+        raise ValueError("encode_flow_video needs a C-contiguous out array")
+    encode_polar_video(*flow_polar(flow, unit), max_mag, gamma, out)
 
 
 def video_to_flow(video, max_mag: float | torch.Tensor, gamma: float = DEFAULT_GAMMA):

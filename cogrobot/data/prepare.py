@@ -1,9 +1,9 @@
 """``prepare_dataset``: episodes -> clips + flow videos + first frames on disk, resumable and parallel.
 
-Stage 1 (worker processes, one task per episode): read, resize, cut clips, estimate f_{0->i}, measure
-each clip's motion and sample its flow magnitudes. Each episode's result is a shard in ``DIR/work/``
-named by a hash of the episode's bytes and of every parameter that affects it; a shard that exists
-is reused, so a re-run or an interrupted run only computes what is missing.
+Stage 1 (worker threads, one task per episode): hash the file, read, resize, cut clips, estimate
+f_{0->i}, measure each clip's motion and sample its flow magnitudes. Each episode's result is a
+shard in ``DIR/work/`` named by a hash of the episode's bytes and of every parameter that affects
+it; a shard that exists is reused, so a re-run or an interrupted run only computes what is missing.
 Between the stages the main process applies the low-motion filter and fixes the flow normaliser.
 Stage 2 (the same workers, one task per episode): encode flow videos and write each episode's clips
 into its slice of the split arrays in a staging folder. Then the splits are swapped in and the
@@ -18,7 +18,6 @@ import json
 import os
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -29,18 +28,21 @@ from cogrobot.data.clips import split_episodes
 from cogrobot.data.config import DataConfig
 from cogrobot.data.episodes import list_episodes
 from cogrobot.data.workers import (
-    ROW_ARRAYS,
     Workers,
     allocate,
     check_estimator,
     flow_task,
+    input_hash,
+    read_meta,
+    read_samples,
     shard_done,
+    shard_key,
     write_task,
 )
 from cogrobot.io import write_json
 
-#: In every shard's name: a change of the shard layout (v5: only the clips' steps) never reuses old shards.
-SHARD_VERSION = 5
+#: In every shard's name: a change of the shard layout (v6: flow as magnitude + wheel index) never reuses old shards.
+SHARD_VERSION = 6
 
 
 def _flow_spec(flow) -> dict:
@@ -59,19 +61,14 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
 
 
-def _file_hash(path: Path) -> str:
-    try:
-        return store.hash_files([path])
-    except OSError as exc:
-        raise DataError(f"{path}: cannot read episode file: {exc}") from None
-
-
 def _file_hashes(paths: list[Path], threads: int) -> list[str]:
     """sha256 of each episode file, in ``threads`` threads (one per worker: hashlib releases the GIL)."""
     if threads <= 1:
-        return [_file_hash(p) for p in paths]
+        return [input_hash(p) for p in paths]
+    from concurrent.futures import ThreadPoolExecutor
+
     with ThreadPoolExecutor(threads) as pool:
-        return list(pool.map(_file_hash, paths))
+        return list(pool.map(input_hash, paths))
 
 
 def _remove_leftovers(out: Path) -> None:
@@ -100,21 +97,23 @@ def _select(cfg: DataConfig, good: list[str], shard_of: dict, split_of: dict) ->
     samples, filtered = [], {s: 0 for s in store.SPLITS}
     for n in good:
         split = split_of[n]
-        with np.load(Path(shard_of[n]) / "meta.npz") as z:
-            motion, starts, instruction = z["motion"], z["starts"], str(z["instruction"])
-            keep = motion >= cfg.min_motion
-            if split == "train" and keep.any():
-                samples.append(z["samples"][keep].ravel())
+        meta = read_meta(shard_of[n])
+        motion = np.asarray(meta["motion"], np.float32)
+        keep = motion >= cfg.min_motion
+        if split == "train" and keep.any():
+            samples.append(read_samples(shard_of[n], meta)[keep].ravel())
         filtered[split] += int((~keep).sum())
         if keep.any():
             parts[split].append(
                 {
                     "name": n,
                     "shard": shard_of[n],
-                    "keep": keep,
+                    "meta": meta,
+                    "keep": np.flatnonzero(keep),
                     "motion": motion[keep],
-                    "starts": starts[keep],
-                    "instruction": instruction,
+                    "starts": np.asarray(meta["starts"], np.int32)[keep],
+                    "clip_max": np.asarray(meta["clip_max"], np.float32)[keep],
+                    "instruction": meta["instruction"],
                 }
             )
     if cfg.flow_max_mag:
@@ -135,34 +134,41 @@ def _allocate_splits(staging: Path, cfg: DataConfig, parts: dict, max_mag: float
         folder = staging / split
         folder.mkdir(parents=True)
         rows = counts[split] = sum(len(p["starts"]) for p in ps)
-        for name, shape in (
-            ("frames", (rows, f, s, s, 3)),
-            ("flow_video", (rows, f, s, s, 3)),
-            ("first_frame", (rows, s, s, 3)),
-        ):
-            allocate(folder / f"{name}.npy", shape)
+        data_offset = {
+            name: allocate(folder / f"{name}.npy", shape)
+            for name, shape in (
+                ("frames", (rows, f, s, s, 3)),
+                ("flow_video", (rows, f, s, s, 3)),
+                ("first_frame", (rows, s, s, 3)),
+            )
+        }
         offset = 0
         for p in ps:
+            p["scales"] = (
+                np.maximum(p["clip_max"], np.float32(1e-3))
+                if cfg.normalize == "clip"
+                else np.full(len(p["keep"]), max_mag, np.float32)
+            )
             tasks.append(
                 {
                     "folder": str(folder),
+                    "data_offset": data_offset,
                     "shard": p["shard"],
-                    "keep": p["keep"].tolist(),
+                    "meta": p["meta"],
+                    "keep": p["keep"],
+                    "scales": [float(x) for x in p["scales"]],
                     "offset": offset,
-                    "mode": cfg.normalize,
-                    "max_mag": max_mag,
                     "gamma": cfg.flow_gamma,
                     "num_frames": cfg.num_frames,
                     "interval": cfg.interval,
                 }
             )
-            offset += len(p["starts"])
+            offset += len(p["keep"])
     return tasks, counts
 
 
-def _write_index(staging: Path, parts: dict, written: list[dict], instr_ids: dict) -> None:
+def _write_index(staging: Path, parts: dict, instr_ids: dict) -> None:
     """The small per-clip arrays of every split (see cogrobot.data.store)."""
-    scales = iter(written)
     for split, ps in parts.items():
         meta = {"episode_index": [], "start": [], "instruction_id": [], "max_mag": [], "motion": []}
         for i, p in enumerate(ps):
@@ -170,7 +176,7 @@ def _write_index(staging: Path, parts: dict, written: list[dict], instr_ids: dic
             meta["episode_index"] += [i] * k
             meta["start"] += p["starts"].tolist()
             meta["instruction_id"] += [instr_ids[p["instruction"]]] * k
-            meta["max_mag"] += next(scales)["scales"]
+            meta["max_mag"] += p["scales"].tolist()
             meta["motion"] += p["motion"].tolist()
         for k, v in meta.items():
             dtype = np.float32 if k in ("max_mag", "motion") else np.int32
@@ -178,10 +184,13 @@ def _write_index(staging: Path, parts: dict, written: list[dict], instr_ids: dic
 
 
 def _content_hash(staging: Path, parts: dict, written: list[dict]) -> str:
-    """sha256 over every split array: the per-episode row digests of the big ones, the bytes of the small ones.
+    """sha256 over every split array: per-episode digests of the big ones, the bytes of the small ones.
 
-    The stage-2 workers digest the rows they write, so the big arrays are never read back; the result
-    depends only on the data (not on the number of workers or on reused shards).
+    ``flow_video``: the digest of the rows each stage-2 task wrote. ``frames`` and ``first_frame``
+    are copies of the shard's frames at known indices: their digest covers those frames (digested
+    once, in stage 1) and the indices, so a different array still gives a different hash. Nothing
+    is read back here; the result depends only on the data (not on the number of workers or on
+    reused shards).
     """
     h, digests = hashlib.sha256(), iter(written)
     for split, ps in parts.items():
@@ -189,9 +198,9 @@ def _content_hash(staging: Path, parts: dict, written: list[dict]) -> str:
         for name in store.ARRAYS:
             path = staging / split / f"{name}.npy"
             h.update(f"{split}/{name}:{len(rows)}:".encode())
-            if name in ROW_ARRAYS:
+            if name in ("frames", "first_frame", "flow_video"):
                 for d in rows:
-                    h.update(bytes.fromhex(d[name]))
+                    h.update(bytes.fromhex(d["flow_video" if name == "flow_video" else "frames"]))
             else:
                 h.update(path.read_bytes())
     return h.hexdigest()
@@ -221,11 +230,11 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
     paths, names = _names(episodes)
     spec = _flow_spec(flow)
     params = {"data": cfg.model_dump(mode="json", exclude={"workers", "strict"}), "flow": spec}
-    inputs = dict(zip(names, _file_hashes(paths, cfg.workers)))
-    params_hash, inputs_hash = _digest(params), _digest(inputs)
-    if (out / "manifest.json").is_file():
+    params_hash, inputs = _digest(params), {}
+    if (out / "manifest.json").is_file():  # hash the files now, to know whether there is anything to do
+        inputs = dict(zip(names, _file_hashes(paths, cfg.workers)))
         manifest = store.read_manifest(out)
-        if manifest["params_hash"] == params_hash and manifest["inputs_hash"] == inputs_hash:
+        if manifest["params_hash"] == params_hash and manifest["inputs_hash"] == _digest(inputs):
             return {**manifest["summary"], "reused": True, "seconds": round(time.time() - t0, 3)}
 
     split_of = split_episodes(names, cfg.val_fraction, cfg.seed)
@@ -233,19 +242,20 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
     tasks = []
     for n, p in zip(names, paths):
         stride = cfg.stride if split_of[n] == "train" else cfg.val_stride
-        key = _digest({"v": SHARD_VERSION, "input": inputs[n], "stride": stride, "flow": spec, **shard_params})[:20]
         tasks.append(
             {
                 "name": n,
                 "path": str(p),
                 "stride": stride,
-                "shard": str(out / "work" / key),
+                "input": inputs.get(n),  # None: the worker hashes the file (no manifest to compare with)
+                "work": str(out / "work"),
+                "key": {"v": SHARD_VERSION, "stride": stride, "flow": spec, **shard_params},
                 "data": shard_params,
             }
         )
     (out / "work").mkdir(parents=True, exist_ok=True)
     _remove_leftovers(out)
-    if any(not shard_done(t["shard"]) for t in tasks):
+    if not inputs or not all(shard_done(Path(t["work"]) / shard_key(t["input"], t["key"])) for t in tasks):
         check_estimator(spec)  # a missing weights file fails now, in one line, not inside a worker
     counted = {"clips": 0, "bad": 0}
 
@@ -259,6 +269,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
     staging = out / f".staging-{os.getpid()}"
     with Workers(cfg.workers, spec) as workers:
         results = {r["name"]: r for r in workers.map(flow_task, tasks, "flow", progress, on_flow)}
+        inputs = {n: results[n]["input"] for n in names}
         bad = [{"episode": n, "error": results[n]["error"]} for n in names if "error" in results[n]]
         good = [n for n in names if "shard" in results[n]]
         if not good:
@@ -267,7 +278,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
         write_tasks, counts = _allocate_splits(staging, cfg, parts, max_mag)
         written = workers.map(write_task, write_tasks, "write", progress)
     instructions = sorted({p["instruction"] for ps in parts.values() for p in ps})
-    _write_index(staging, parts, written, {t: i for i, t in enumerate(instructions)})
+    _write_index(staging, parts, {t: i for i, t in enumerate(instructions)})
     content_hash = _content_hash(staging, parts, written)
     summary = {
         "out": str(out),
@@ -300,7 +311,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
             "params": params,
             "params_hash": params_hash,
             "inputs": inputs,
-            "inputs_hash": inputs_hash,
+            "inputs_hash": _digest(inputs),
             "content_hash": content_hash,
             "normalizer": {"mode": cfg.normalize, "max_mag": max_mag, "gamma": cfg.flow_gamma},
             "instructions": instructions,

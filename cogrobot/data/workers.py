@@ -1,44 +1,44 @@
-"""The per-episode work of ``prepare_dataset``, run in worker processes (or in-process for one worker).
+"""The per-episode work of ``prepare_dataset``, run by ``workers`` threads of this process.
 
-- :data:`flow_task` (stage 1): read the frames the clips use from one camera, resize them, estimate
-  f_{0->i}, measure motion, sample magnitudes; save the episode's shard atomically.
-- :data:`write_task` (stage 2): encode the kept clips' flow videos and write the episode's rows
-  straight into the split arrays through memory maps; digest the rows for the content hash.
+- :data:`flow_task` (stage 1): hash the episode file (unless prepare already did), read the frames
+  the clips use from one camera and resize them; estimate f_{0->i}; keep each clip's flow as the
+  two things its flow video is made of (magnitude and colour-wheel index, :func:`flow_polar`),
+  measure motion, sample magnitudes; save the episode's shard atomically.
+- :data:`write_task` (stage 2): copy the kept clips' frames and encode their flow videos into the
+  split arrays (positioned writes into preallocated files); digest what was written.
 
-Each is a :class:`Stage`: ``load`` (read), ``run`` (compute and write), ``finish`` (hash). Each worker
-uses one torch and one OpenCV thread: one worker per core. A pool worker runs the three in turn; with
-one worker, in this process, a helper thread reads the next episode and hashes the last one's rows
-while the estimator works on this one (reading, inflating and hashing release the GIL).
+Each is a :class:`Stage`: ``load`` (read), ``run`` (compute and write), ``finish`` (hash). Each
+worker is a thread with its own estimator; the process uses one torch and one OpenCV thread, and
+everything heavy (the estimator, inflating, resizing, numpy, hashing, file I/O) runs without the
+GIL, so ``n`` threads keep ``n`` cores busy with no process start-up, no copy-on-write and no
+inter-process traffic. With one worker a helper thread does ``load`` of the next episode and
+``finish`` of the last beside ``run`` of this one.
 """
 
 from __future__ import annotations
 
 import gc
 import hashlib
+import json
+import mmap as _mmap
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+import threading
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from cogrobot.core.errors import DataError
-from cogrobot.data.clips import (
-    check_length,
-    clip_indices,
-    clip_starts,
-    clip_steps,
-    flow_magnitude,
-    motion_of,
-    resize_frames,
-)
+from cogrobot.data.clips import check_length, clip_indices, clip_starts, clip_steps, motion_of, resize_frames
 from cogrobot.data.episodes import read_frames
+from cogrobot.data.store import hash_files
 
-#: Shards keep flow as int16 in 1/32 px (range +-1023 px): exact enough, and fast to convert.
-FLOW_SCALE = 32
+#: Digest of the big per-episode data (shard frames, flow-video rows): the fastest strong hash in
+#: hashlib on x86 with SHA extensions (~1.6 GB/s, against ~1.3 for sha256 and ~0.8 for blake2b).
+ROW_HASH = hashlib.sha1
 _WORKER: dict = {}
 
 
@@ -61,20 +61,8 @@ def one_thread():
         cv2.setNumThreads(saved[1])
 
 
-def _init_worker(flow_spec: dict, freeze: bool = True) -> None:
-    import cv2
-    import torch
-
-    if freeze:  # a forked worker: what it inherited (torch and all) is never garbage; keep the collector off it
-        gc.freeze()
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-    _WORKER["spec"] = flow_spec
-    _WORKER.pop("flow", None)
-
-
 def check_estimator(spec: dict) -> None:
-    """Build the estimator once here (on the CPU, so no CUDA state reaches forked workers) to surface config errors."""
+    """Build the estimator once here (on the CPU) to surface config errors (e.g. missing weights) in one line."""
     from cogrobot.registry import get_registry
 
     params = dict(spec)
@@ -85,25 +73,81 @@ def check_estimator(spec: dict) -> None:
 
 
 def _estimator():
-    if "flow" not in _WORKER:  # built on first use, so a run that only reuses shards builds nothing
+    """This thread's estimator, built on first use (a run that only reuses shards builds none)."""
+    flows = _WORKER["flows"]
+    key = threading.get_ident()
+    if key not in flows:
         from cogrobot.registry import get_registry
 
         spec = dict(_WORKER["spec"])
-        _WORKER["flow"] = get_registry().build("flow", spec.pop("type"), spec)
-    return _WORKER["flow"]
+        flows[key] = get_registry().build("flow", spec.pop("type"), spec)
+    return flows[key]
 
 
 def shard_done(shard: str | Path) -> bool:
-    """A shard folder is complete once its ``meta.npz`` exists (the folder appears by one rename)."""
-    return (Path(shard) / "meta.npz").is_file()
+    """A shard folder is complete once its ``meta.json`` exists (the folder appears by one rename)."""
+    return (Path(shard) / "meta.json").is_file()
 
 
-def _write_npy(path: Path, shape: tuple, dtype, blocks) -> None:
-    """Stream ``blocks`` (arrays whose bytes fill ``shape`` in order) into a ``.npy`` file, without a memory map."""
+def shard_key(input_hash: str, key: dict) -> str:
+    """The shard folder name of an episode: its file's hash and every parameter that affects the shard."""
+    text = json.dumps({**key, "input": input_hash}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def input_hash(path: str | Path) -> str:
+    """sha256 of an episode file (its name and bytes); a one-line DataError when it cannot be read."""
+    try:
+        return hash_files([path])
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read episode file: {exc}") from None
+
+
+def _npy_header(fh, shape: tuple, dtype) -> None:
+    np.lib.format.write_array_header_1_0(fh, {"descr": np.dtype(dtype).str, "fortran_order": False, "shape": shape})
+
+
+def _write_npy(path: Path, array: np.ndarray) -> None:
     with open(path, "wb") as fh:
-        np.lib.format.write_array_header_1_0(fh, {"descr": np.dtype(dtype).str, "fortran_order": False, "shape": shape})
-        for block in blocks:
-            fh.write(np.ascontiguousarray(block, dtype=dtype).data)
+        _npy_header(fh, array.shape, array.dtype)
+        fh.write(np.ascontiguousarray(array).data)
+
+
+def _npy_data_offset(fh) -> int:
+    """Where the data of a version-1 ``.npy`` file we wrote starts (its shape and dtype we know already)."""
+    head = fh.read(10)
+    if head[:8] != b"\x93NUMPY\x01\x00":
+        raise DataError(f"{fh.name}: not a shard array of this version; delete the work folder and prepare again")
+    return 10 + int.from_bytes(head[8:10], "little")
+
+
+def _read_npy(path: Path, dtype, shape: tuple, mmap: bool = False) -> np.ndarray:
+    """A shard array (written by this module) without parsing its header: its dtype and shape come from meta.
+
+    ``mmap``: a plain read-only array over a memory map of the file (slices are plain views, not
+    ``np.memmap`` objects).
+    """
+    count = int(np.prod(shape))
+    with open(path, "rb") as fh:
+        offset = _npy_data_offset(fh)
+        if mmap:
+            if not count:
+                return np.zeros(shape, dtype)
+            buf = _mmap.mmap(fh.fileno(), 0, access=_mmap.ACCESS_READ)
+            return np.frombuffer(buf, dtype=dtype, count=count, offset=offset).reshape(shape)
+        fh.seek(offset)
+        return np.fromfile(fh, dtype=dtype, count=count).reshape(shape)
+
+
+def read_meta(shard: str | Path) -> dict:
+    """A shard's ``meta.json``: steps, starts, motion, clip_max, instruction, frames_digest, shapes."""
+    with open(Path(shard) / "meta.json") as fh:
+        return json.load(fh)
+
+
+def read_samples(shard: str | Path, meta: dict) -> np.ndarray:
+    """(N, k) float32 flow-magnitude samples of a shard's clips (for the dataset percentile)."""
+    return _read_npy(Path(shard) / "samples.npy", np.float32, tuple(meta["samples_shape"]))
 
 
 class Stage:
@@ -122,10 +166,12 @@ class Stage:
 
 
 def _load_episode(task: dict):
-    """Stage 1 read: the resized frames of the steps some clip uses, or a result when there is nothing to compute."""
-    shard = Path(task["shard"])
+    """Stage 1 read: the resized frames of the steps some clip uses (and their digest), or a finished result."""
+    inp = task.get("input") or input_hash(task["path"])
+    shard = Path(task["work"]) / shard_key(inp, task["key"])
+    done = {"name": task["name"], "input": inp, "shard": str(shard)}
     if shard_done(shard):
-        return {"name": task["name"], "shard": str(shard), "reused": True}
+        return {**done, "reused": True}
     cfg = task["data"]
     f, interval = cfg["num_frames"], cfg["interval"]
 
@@ -136,115 +182,181 @@ def _load_episode(task: dict):
     try:
         frames, ep = read_frames(task["path"], cfg["camera"], wanted)  # one camera, the clips' steps only
     except DataError as exc:
-        return {"name": task["name"], "error": str(exc)}
-    return resize_frames(frames, cfg["size"]), wanted(len(ep)), ep
+        return {"name": task["name"], "input": inp, "error": str(exc)}
+    frames = resize_frames(frames, cfg["size"])
+    return done, frames, wanted(len(ep)), ep, ROW_HASH(frames).hexdigest()
+
+
+#: Shards keep |flow| as uint16 in 1/MAG_SCALE px (up to 1023.98 px).
+MAG_SCALE = 64
 
 
 def _compute_flow(task: dict, loaded) -> dict:
-    """Stage 1 work -> {'name', 'shard', 'reused', 'clips'}.
+    """Stage 1 work -> {'name', 'input', 'shard', 'reused', 'clips'}.
 
     The shard is a folder: ``frames.npy`` (K, S, S, 3) uint8, the resized frames of the K steps some
-    clip uses (read and resized once per episode, however many clips share them); ``flow.npy``
-    (N, F - 1, S, S, 2) int16 in 1/FLOW_SCALE px, streamed clip by clip so a long episode never sits
-    in memory; ``meta.npz`` with those steps, clip starts, motion, per-clip maximum, magnitude
-    samples and the instruction. It is built in a temp folder and renamed into place.
+    clip uses (read and resized once per episode, however many clips share them); ``mag.npy``
+    (N, F - 1, S, S) uint16 |f_{0->i}| in 1/MAG_SCALE px and ``wheel.npy`` (N, F - 1, S, S) uint16, the
+    colour-wheel index of its direction (see :func:`~cogrobot.data.flowviz.flow_polar`): all a flow
+    video needs besides the normaliser, streamed clip by clip so a long episode never sits in
+    memory; ``samples.npy`` (N, k) float32 magnitude samples; ``meta.json`` with the steps, clip
+    starts, motion, per-clip maximum, instruction and the frames' digest. It is built in a temp
+    folder and renamed into place.
     """
+    from cogrobot.data.flowviz import flow_polar
+
     if isinstance(loaded, dict):
         return loaded
-    frames, steps, ep = loaded
-    shard, cfg = Path(task["shard"]), task["data"]
+    done, frames, steps, ep, frames_digest = loaded
+    shard, cfg = Path(done["shard"]), task["data"]
     f, s, interval = cfg["num_frames"], cfg["size"], cfg["interval"]
     starts = clip_starts(len(ep), f, interval, task["stride"])
-    tmp = shard.with_name(f".{shard.name}.{os.getpid()}.tmp")
+    tmp = shard.with_name(f".{shard.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    np.save(tmp / "frames.npy", frames)
+    _write_npy(tmp / "frames.npy", frames)
     motion, clip_max, samples = [], [], []
-
-    def flows():
-        for start in starts:
-            flow = _estimator().from_first(frames[np.searchsorted(steps, clip_indices(start, f, interval))])
-            mag = flow_magnitude(flow)  # (F - 1, S, S)
-            motion.append(motion_of(magnitude=mag))
-            clip_max.append(mag.max())
-            samples.append(mag.ravel()[:: max(1, mag.size // 4096)])  # every k-th pixel, for the dataset percentile
-            flow *= FLOW_SCALE  # in place: the estimator's array is ours
-            yield np.rint(flow, out=flow)
-
-    _write_npy(tmp / "flow.npy", (len(starts), f - 1, s, s, 2), np.int16, flows())
-    np.savez(
-        tmp / "meta.npz",
-        steps=np.asarray(steps, np.int32),
-        starts=np.asarray(starts, np.int32),
-        motion=np.asarray(motion, np.float32),
-        clip_max=np.asarray(clip_max, np.float32),
-        samples=np.stack(samples).astype(np.float32),
-        instruction=np.asarray(ep.instruction),
-    )
+    shape = (len(starts), f - 1, s, s)
+    clips = (np.searchsorted(steps, clip_indices(start, f, interval)) for start in starts)
+    with open(tmp / "mag.npy", "wb") as fm, open(tmp / "wheel.npy", "wb") as fw:
+        _npy_header(fm, shape, np.uint16)
+        _npy_header(fw, shape, np.uint16)
+        for flow in _estimator().clips_from_first(frames, clips):
+            mag, wheel = flow_polar(flow)  # (F - 1, S, S) each
+            reach = mag.reshape(f - 1, -1).max(0)  # the largest |f_{0->i}| each pixel reaches
+            motion.append(motion_of(reach=reach))
+            clip_max.append(float(reach.max()))
+            samples.append(mag.reshape(-1)[:: max(1, mag.size // 4096)].copy())  # every k-th pixel, for the percentile
+            mag *= MAG_SCALE
+            mag += 0.5  # the cast truncates: this rounds
+            fm.write(np.minimum(mag, 65535, out=mag).astype(np.uint16).data)
+            fw.write(wheel.data)
+    samples = np.stack(samples)
+    _write_npy(tmp / "samples.npy", samples)
+    meta = {
+        "steps": np.asarray(steps).tolist(),
+        "starts": list(starts),
+        "motion": np.asarray(motion, np.float32).tolist(),
+        "clip_max": np.asarray(clip_max, np.float32).tolist(),
+        "instruction": ep.instruction,
+        "frames_digest": frames_digest,
+        "frames_shape": list(frames.shape),
+        "flow_shape": list(shape),
+        "samples_shape": list(samples.shape),
+    }
+    with open(tmp / "meta.json", "w") as fh:
+        fh.write(json.dumps(meta))  # dumps: the C encoder in one go (dump encodes in Python, piece by piece)
     try:
         os.replace(tmp, shard)
     except OSError:  # another run finished the same shard first: keep theirs
         shutil.rmtree(tmp, ignore_errors=True)
-    return {"name": task["name"], "shard": str(shard), "reused": False, "clips": len(starts)}
-
-
-def _nothing(task: dict) -> None:
-    return None
+    return {**done, "reused": False, "clips": len(starts)}
 
 
 def _as_is(task: dict, result: dict) -> dict:
     return result
 
 
-#: Stage 1 for one episode -> {'name', 'shard', ...} or {'name', 'error'}.
+#: Stage 1 for one episode -> {'name', 'input', 'shard', ...} or {'name', 'input', 'error'}.
 flow_task = Stage(_load_episode, _compute_flow, _as_is)
 
 #: The split arrays stage 2 fills row by row (the rest are small, written by the main process).
 ROW_ARRAYS = ("frames", "flow_video", "first_frame")
 
 
-def _write_rows(task: dict, _loaded=None) -> dict:
-    """Stage 2 work: encode the kept clips' flow videos into rows [offset, offset + n) of a split."""
-    from cogrobot.data.flowviz import encode_flow_video
+def _pwrite(fd: int, array: np.ndarray, offset: int) -> None:
+    view = memoryview(np.ascontiguousarray(array)).cast("B")
+    while view:
+        n = os.pwrite(fd, view, offset)
+        view, offset = view[n:], offset + n
 
-    folder, shard, off = Path(task["folder"]), Path(task["shard"]), task["offset"]
-    keep = np.flatnonzero(np.asarray(task["keep"]))
-    with np.load(shard / "meta.npz") as z:
-        steps, starts, clip_max = z["steps"], z["starts"], z["clip_max"]
-    frames = np.load(shard / "frames.npy", mmap_mode="r")
-    flow = np.load(shard / "flow.npy", mmap_mode="r")
-    arrays = {n: np.load(folder / f"{n}.npy", mmap_mode="r+") for n in ROW_ARRAYS}
-    scales = np.maximum(clip_max[keep], 1e-3) if task["mode"] == "clip" else np.full(len(keep), task["max_mag"])
-    for row, (j, scale) in enumerate(zip(keep, scales), start=off):
-        clip = frames[np.searchsorted(steps, clip_indices(int(starts[j]), task["num_frames"], task["interval"]))]
-        arrays["frames"][row] = clip
-        arrays["first_frame"][row] = clip[0]
-        encode_flow_video(flow[j], float(scale), task["gamma"], out=arrays["flow_video"][row], unit=1.0 / FLOW_SCALE)
-    rows = {n: a[off : off + len(keep)] for n, a in arrays.items()}
-    return {"scales": scales.astype(np.float32).tolist(), "rows": rows}
+
+def _copy_frames(task: dict):
+    """Stage 2 read: write the kept clips' frames and first frames (copies of the shard's frames); open the flow.
+
+    ``task``: folder, shard, offset, data offsets of the split files, the shard's meta (steps, kept
+    starts, frames digest and shapes), the kept clips' indices and scales, num_frames, interval, gamma.
+    """
+    folder, shard, off, meta = Path(task["folder"]), Path(task["shard"]), task["offset"], task["meta"]
+    f, interval = task["num_frames"], task["interval"]
+    frames = _read_npy(shard / "frames.npy", np.uint8, tuple(meta["frames_shape"]))
+    starts = np.asarray(meta["starts"], np.int64)[task["keep"]]
+    rows = np.searchsorted(np.asarray(meta["steps"]), starts[:, None] + interval * np.arange(f))  # (n, F)
+    clip_bytes, first_bytes = f * frames[0].nbytes, frames[0].nbytes
+    fds = {n: os.open(folder / f"{n}.npy", os.O_WRONLY) for n in ("frames", "first_frame")}
+    try:
+        for lo in range(0, len(rows), 64):  # a bounded block of clips at a time
+            block = frames[rows[lo : lo + 64]]  # (b, F, S, S, 3)
+            _pwrite(fds["frames"], block, task["data_offset"]["frames"] + (off + lo) * clip_bytes)
+            _pwrite(fds["first_frame"], block[:, 0], task["data_offset"]["first_frame"] + (off + lo) * first_bytes)
+    finally:
+        for fd in fds.values():
+            os.close(fd)
+    # frames and first_frame are exact copies of the shard's frames at these indices: digest those
+    h = ROW_HASH(f"{meta['frames_digest']}:{frames.shape}:{f}".encode())
+    h.update(np.ascontiguousarray(rows, np.int32).data)
+    flow_shape = tuple(meta["flow_shape"])
+    return {
+        "mag": _read_npy(shard / "mag.npy", np.uint16, flow_shape, mmap=True),
+        "wheel": _read_npy(shard / "wheel.npy", np.uint16, flow_shape, mmap=True),
+        "frames_digest": h.hexdigest(),
+    }
+
+
+def _write_rows(task: dict, loaded: dict) -> dict:
+    """Stage 2 work: encode the kept clips' flow videos into rows [offset, offset + n) of the split."""
+    from cogrobot.data.flowviz import encode_polar_video
+
+    path = Path(task["folder"]) / "flow_video.npy"
+    mag, wheel = loaded["mag"], loaded["wheel"]
+    _, fm1, s, _ = mag.shape
+    video = np.empty((fm1 + 1, s, s, 3), np.uint8)
+    start = task["data_offset"]["flow_video"] + task["offset"] * video.nbytes
+    fd = os.open(path, os.O_WRONLY)
+    try:
+        for row, (j, scale) in enumerate(zip(task["keep"], task["scales"])):
+            encode_polar_video(mag[j], wheel[j], scale, task["gamma"], out=video, unit=1.0 / MAG_SCALE)
+            _pwrite(fd, video, start + row * video.nbytes)
+    finally:
+        os.close(fd)
+    rows = (str(path), start, len(task["keep"]) * video.nbytes)
+    return {"digests": {"frames": loaded["frames_digest"]}, "rows": rows}
 
 
 def _digest_rows(task: dict, result: dict) -> dict:
-    """Stage 2 finish: sha256 of the rows just written, per array (prepare combines them into the content hash)."""
-    rows = result.pop("rows")
-    result["digests"] = {n: hashlib.sha256(memoryview(a).cast("B")).hexdigest() for n, a in rows.items()}
-    del rows  # the last views of the memory maps: unmapped, the pages reach the files
+    """Stage 2 finish: digest of the flow-video rows just written (prepare combines digests into the content hash)."""
+    path, start, size = result.pop("rows")
+    h = ROW_HASH()
+    with open(path, "rb") as fh:
+        fh.seek(start)
+        while size > 0:
+            block = fh.read(min(size, 1 << 22))
+            if not block:
+                raise DataError(f"{path}: short read while hashing rows")
+            h.update(block)
+            size -= len(block)
+    result["digests"]["flow_video"] = h.hexdigest()
     return result
 
 
-#: Stage 2 for one episode -> {'scales', 'digests'}.
-write_task = Stage(_nothing, _write_rows, _digest_rows)
+#: Stage 2 for one episode -> {'digests'}.
+write_task = Stage(_copy_frames, _write_rows, _digest_rows)
 
 
-def allocate(path: Path, shape: tuple) -> None:
-    """Create an all-zero uint8 ``.npy`` of ``shape`` for the workers to fill through memory maps (a sparse file)."""
+def allocate(path: Path, shape: tuple) -> int:
+    """Create an all-zero uint8 ``.npy`` of ``shape`` for the workers to fill by positioned writes (a sparse file).
+
+    Returns where its data starts.
+    """
     with open(path, "wb") as fh:
         np.lib.format.write_array_header_1_0(fh, {"descr": "|u1", "fortran_order": False, "shape": tuple(shape)})
-        fh.truncate(fh.tell() + int(np.prod(shape)))
+        start = fh.tell()
+        fh.truncate(start + int(np.prod(shape)))
+    return start
 
 
 def _ahead(stage: Stage, tasks: list):
-    """``map(stage, tasks)`` in this process, with ``load`` of the next task and ``finish`` of the last in a thread."""
+    """``map(stage, tasks)`` in this thread, with ``load`` of the next task and ``finish`` of the last in a helper."""
     if not tasks:
         return
     with ThreadPoolExecutor(1) as helper:
@@ -262,37 +374,49 @@ def _ahead(stage: Stage, tasks: list):
 
 
 class Workers:
-    """``map`` over a fork pool of ``n`` processes, or in this process (one thread) when ``n`` is 1."""
+    """``map`` over ``n`` worker threads of this process (one, with a read-ahead helper, when ``n`` is 1)."""
 
     def __init__(self, n: int, flow_spec: dict):
-        self.n, self.spec, self.pool = n, flow_spec, None
+        self.n, self.spec = n, flow_spec
 
     def __enter__(self):
-        if self.n > 1:
-            self.pool = ProcessPoolExecutor(
-                self.n, mp_context=get_context("fork"), initializer=_init_worker, initargs=(self.spec,)
-            )
-        else:
-            self._threads = one_thread()
-            self._threads.__enter__()
-            gc.freeze()  # the collector skips this process's existing objects while we work (undone in __exit__)
-            _init_worker(self.spec, freeze=False)
+        self._threads = one_thread()
+        self._threads.__enter__()
+        gc.freeze()  # the collector skips this process's existing objects while we work (undone in __exit__)
+        _WORKER.update(spec=self.spec, flows={})
         return self
 
     def __exit__(self, *exc):
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-        else:
-            gc.unfreeze()
-            self._threads.__exit__(*exc)
+        _WORKER.pop("flows", None)
+        gc.unfreeze()
+        self._threads.__exit__(*exc)
 
-    def map(self, stage: Stage, tasks, desc: str, progress: bool, on_result=None):
+    def map(self, stage: Stage, tasks, desc: str, progress: bool, on_result=None) -> list:
+        """``[stage(t) for t in tasks]``; ``on_result(result, bar)`` sees each result as it comes."""
+        tasks = list(tasks)
         bar = tqdm(total=len(tasks), unit="episode", desc=desc, disable=not progress, dynamic_ncols=True)
-        results = []
-        for res in self.pool.map(stage, tasks) if self.pool else _ahead(stage, list(tasks)):
-            results.append(res)
-            if on_result:
-                on_result(res, bar)
-            bar.update()
-        bar.close()
-        return results
+        try:
+            if self.n == 1:
+                results = []
+                for res in _ahead(stage, tasks):
+                    results.append(res)
+                    if on_result:
+                        on_result(res, bar)
+                    bar.update()
+                return results
+            results = [None] * len(tasks)
+            with ThreadPoolExecutor(self.n, thread_name_prefix="prepare") as pool:
+                futures = {pool.submit(stage, t): i for i, t in enumerate(tasks)}
+                try:
+                    for fut in as_completed(futures):
+                        res = results[futures[fut]] = fut.result()
+                        if on_result:
+                            on_result(res, bar)
+                        bar.update()
+                except BaseException:
+                    for fut in futures:
+                        fut.cancel()
+                    raise
+            return results
+        finally:
+            bar.close()

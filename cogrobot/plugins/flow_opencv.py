@@ -58,6 +58,18 @@ class DISFlow(FlowEstimator):
             out[i] = self._dis.calc(a, b, None)
         return out
 
+    def clips_from_first(self, frames: np.ndarray, clips):
+        """The flows of :meth:`from_first` for clips of one episode, each frame converted to grey once."""
+        _check(frames, frames)
+        gray = _gray(frames)
+        for idx in clips:
+            idx = [int(i) for i in idx]
+            out = np.empty((len(idx) - 1, *frames.shape[1:3], 2), dtype=np.float32)
+            src = gray[idx[0]]
+            for k, j in enumerate(idx[1:]):
+                out[k] = self._dis.calc(src, gray[j], None)
+            yield out
+
 
 class FarnebackFlow(FlowEstimator):
     """OpenCV Farneback polynomial-expansion flow: slower than DIS, smooth."""
