@@ -95,10 +95,19 @@ def test_reuse_and_resume(prepared, tmp_path):
         make_loader(fresh, "train", 4)
 
 
-def test_two_workers_same_result(prepared, tmp_path):
+def test_two_workers_same_result(prepared, tmp_path, monkeypatch):
     eps, _, summary = prepared
-    two = prepare_dataset(eps, tmp_path / "out", {**CFG, "workers": 2}, progress=False)
+    two = prepare_dataset(eps, tmp_path / "out", {**CFG, "workers": 2}, progress=False)  # threads (DIS is GIL-free)
     assert two["content_hash"] == summary["content_hash"]
+    from cogrobot.plugins.flow_opencv import DISFlow
+
+    monkeypatch.setattr(DISFlow, "gil_free", False)  # as for a torch estimator: a pool of worker processes
+    procs = prepare_dataset(eps, tmp_path / "procs", {**CFG, "workers": 2}, progress=False)
+    assert procs["content_hash"] == summary["content_hash"]
+    for split in ("train", "val"):
+        a, b = open_split(tmp_path / "out", split), open_split(tmp_path / "procs", split)
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name])
 
 
 def test_low_motion_filter_counts(tmp_path):

@@ -18,6 +18,9 @@ class FlowEstimator(Component, ABC):
 
     kind = "flow"
     _interface = True
+    #: True when estimating runs almost entirely without the GIL (OpenCV's estimators): prepare then
+    #: runs its workers as threads of one process; otherwise (many small torch ops) as processes.
+    gil_free: bool = False
 
     def __init__(self, config=None):
         self.config = self.parse_config(config)

@@ -78,13 +78,18 @@ def motion_of(flow: np.ndarray | None = None, magnitude: np.ndarray | None = Non
     if reach is None:
         mag = flow_magnitude(flow) if magnitude is None else magnitude
         reach = mag.max(0)
-    r = np.asarray(reach).reshape(-1)
-    q = 0.95 * (r.size - 1)
-    lo = int(q)
+    return percentile(reach, 95)
+
+
+def percentile(x: np.ndarray, q: float) -> float:
+    """``np.percentile(x, q)`` (linear interpolation between the two nearest ranks) from one partial sort."""
+    r = np.asarray(x).reshape(-1)
+    pos = q / 100 * (r.size - 1)
+    lo = int(pos)
     hi = min(lo + 1, r.size - 1)
     part = np.partition(r, (lo, hi))
     a, b = float(part[lo]), float(part[hi])
-    return a + (b - a) * (q - lo)
+    return a + (b - a) * (pos - lo)
 
 
 def check_length(length: int, span: int, source: str) -> None:

@@ -24,10 +24,11 @@ import numpy as np
 
 from cogrobot.core.errors import DataError
 from cogrobot.data import store
-from cogrobot.data.clips import split_episodes
+from cogrobot.data.clips import percentile, split_episodes
 from cogrobot.data.config import DataConfig
 from cogrobot.data.episodes import list_episodes
 from cogrobot.data.workers import (
+    INPUT_HASH,
     Workers,
     allocate,
     check_estimator,
@@ -57,18 +58,24 @@ def _flow_spec(flow) -> dict:
     return {"type": name, **cls.parse_config(spec).model_dump(mode="json")}
 
 
+def _flow_class(spec: dict):
+    from cogrobot.registry import get_registry
+
+    return get_registry().get("flow", spec["type"])
+
+
 def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
 
 
-def _file_hashes(paths: list[Path], threads: int) -> list[str]:
-    """sha256 of each episode file, in ``threads`` threads (one per worker: hashlib releases the GIL)."""
+def _file_hashes(paths: list[Path], threads: int, algo: str) -> list[str]:
+    """The hash of each episode file, in ``threads`` threads (one per worker: hashlib releases the GIL)."""
     if threads <= 1:
-        return [input_hash(p) for p in paths]
+        return [input_hash(p, algo) for p in paths]
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(threads) as pool:
-        return list(pool.map(input_hash, paths))
+        return list(pool.map(lambda p: input_hash(p, algo), paths))
 
 
 def _remove_leftovers(out: Path) -> None:
@@ -119,7 +126,7 @@ def _select(cfg: DataConfig, good: list[str], shard_of: dict, split_of: dict) ->
     if cfg.flow_max_mag:
         max_mag = float(cfg.flow_max_mag)
     elif samples:
-        max_mag = max(float(np.percentile(np.concatenate(samples), cfg.flow_percentile)), 1e-3)
+        max_mag = max(percentile(np.concatenate(samples), cfg.flow_percentile), 1e-3)
     else:
         max_mag = 1.0
     return parts, filtered, max_mag
@@ -230,10 +237,11 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
     paths, names = _names(episodes)
     spec = _flow_spec(flow)
     params = {"data": cfg.model_dump(mode="json", exclude={"workers", "strict"}), "flow": spec}
-    params_hash, inputs = _digest(params), {}
+    params_hash, inputs, algo = _digest(params), {}, INPUT_HASH
     if (out / "manifest.json").is_file():  # hash the files now, to know whether there is anything to do
-        inputs = dict(zip(names, _file_hashes(paths, cfg.workers)))
         manifest = store.read_manifest(out)
+        algo = manifest.get("inputs_algo", "sha256")  # what it was written with (sha256 before there was a choice)
+        inputs = dict(zip(names, _file_hashes(paths, cfg.workers, algo)))
         if manifest["params_hash"] == params_hash and manifest["inputs_hash"] == _digest(inputs):
             return {**manifest["summary"], "reused": True, "seconds": round(time.time() - t0, 3)}
 
@@ -248,6 +256,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
                 "path": str(p),
                 "stride": stride,
                 "input": inputs.get(n),  # None: the worker hashes the file (no manifest to compare with)
+                "input_algo": algo,
                 "work": str(out / "work"),
                 "key": {"v": SHARD_VERSION, "stride": stride, "flow": spec, **shard_params},
                 "data": shard_params,
@@ -267,7 +276,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
             raise DataError(res["error"])
 
     staging = out / f".staging-{os.getpid()}"
-    with Workers(cfg.workers, spec) as workers:
+    with Workers(cfg.workers, spec, processes=not _flow_class(spec).gil_free) as workers:
         results = {r["name"]: r for r in workers.map(flow_task, tasks, "flow", progress, on_flow)}
         inputs = {n: results[n]["input"] for n in names}
         bad = [{"episode": n, "error": results[n]["error"]} for n in names if "error" in results[n]]
@@ -311,6 +320,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
             "params": params,
             "params_hash": params_hash,
             "inputs": inputs,
+            "inputs_algo": algo,
             "inputs_hash": _digest(inputs),
             "content_hash": content_hash,
             "normalizer": {"mode": cfg.normalize, "max_mag": max_mag, "gamma": cfg.flow_gamma},

@@ -89,9 +89,9 @@ def open_split(root: str | Path, split: str, mmap: bool = True) -> dict[str, np.
     return out
 
 
-def hash_files(paths) -> str:
-    """sha256 over the bytes of ``paths`` in order (streamed)."""
-    h = hashlib.sha256()
+def hash_files(paths, algo: str = "sha256") -> str:
+    """``algo`` (a hashlib name) over the names and bytes of ``paths`` in order (streamed)."""
+    h = hashlib.new(algo)
     for p in paths:
         h.update(Path(p).name.encode())
         with open(p, "rb") as f:

@@ -24,7 +24,7 @@ import mmap as _mmap
 import os
 import shutil
 import threading
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -95,10 +95,14 @@ def shard_key(input_hash: str, key: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-def input_hash(path: str | Path) -> str:
-    """sha256 of an episode file (its name and bytes); a one-line DataError when it cannot be read."""
+#: How episode files are hashed (name and bytes) for shard names and the manifest's ``inputs``.
+INPUT_HASH = "sha1"
+
+
+def input_hash(path: str | Path, algo: str = INPUT_HASH) -> str:
+    """The hash of an episode file (its name and bytes); a one-line DataError when it cannot be read."""
     try:
-        return hash_files([path])
+        return hash_files([path], algo)
     except OSError as exc:
         raise DataError(f"{path}: cannot read episode file: {exc}") from None
 
@@ -167,7 +171,7 @@ class Stage:
 
 def _load_episode(task: dict):
     """Stage 1 read: the resized frames of the steps some clip uses (and their digest), or a finished result."""
-    inp = task.get("input") or input_hash(task["path"])
+    inp = task.get("input") or input_hash(task["path"], task.get("input_algo", INPUT_HASH))
     shard = Path(task["work"]) / shard_key(inp, task["key"])
     done = {"name": task["name"], "input": inp, "shard": str(shard)}
     if shard_done(shard):
@@ -228,8 +232,9 @@ def _compute_flow(task: dict, loaded) -> dict:
             clip_max.append(float(reach.max()))
             samples.append(mag.reshape(-1)[:: max(1, mag.size // 4096)].copy())  # every k-th pixel, for the percentile
             mag *= MAG_SCALE
-            mag += 0.5  # the cast truncates: this rounds
-            fm.write(np.minimum(mag, 65535, out=mag).astype(np.uint16).data)
+            if clip_max[-1] * MAG_SCALE > 65535:
+                np.minimum(mag, 65535, out=mag)
+            fm.write(np.rint(mag, out=mag).astype(np.uint16).data)
             fw.write(wheel.data)
     samples = np.stack(samples)
     _write_npy(tmp / "samples.npy", samples)
@@ -373,20 +378,43 @@ def _ahead(stage: Stage, tasks: list):
         yield finished.result()
 
 
-class Workers:
-    """``map`` over ``n`` worker threads of this process (one, with a read-ahead helper, when ``n`` is 1)."""
+def _init_process(flow_spec: dict) -> None:
+    import cv2
+    import torch
 
-    def __init__(self, n: int, flow_spec: dict):
-        self.n, self.spec = n, flow_spec
+    gc.freeze()  # a forked worker: what it inherited (torch and all) is never garbage; keep the collector off it
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    _WORKER.update(spec=flow_spec, flows={})
+
+
+class Workers:
+    """``map`` over ``n`` workers: threads of this process, or with ``processes`` a fork pool of ``n`` processes.
+
+    One worker runs in this thread with a read-ahead helper. Threads cost nothing to start and share
+    memory, but only scale when the estimator runs without the GIL (``FlowEstimator.gil_free``).
+    """
+
+    def __init__(self, n: int, flow_spec: dict, processes: bool = False):
+        self.n, self.spec, self.pool = n, flow_spec, None
+        self.processes = processes and n > 1
 
     def __enter__(self):
         self._threads = one_thread()
         self._threads.__enter__()
         gc.freeze()  # the collector skips this process's existing objects while we work (undone in __exit__)
         _WORKER.update(spec=self.spec, flows={})
+        if self.processes:
+            from multiprocessing import get_context
+
+            self.pool = ProcessPoolExecutor(
+                self.n, mp_context=get_context("fork"), initializer=_init_process, initargs=(self.spec,)
+            )
         return self
 
     def __exit__(self, *exc):
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
         _WORKER.pop("flows", None)
         gc.unfreeze()
         self._threads.__exit__(*exc)
@@ -405,7 +433,9 @@ class Workers:
                     bar.update()
                 return results
             results = [None] * len(tasks)
-            with ThreadPoolExecutor(self.n, thread_name_prefix="prepare") as pool:
+            threads = None if self.pool else ThreadPoolExecutor(self.n, thread_name_prefix="prepare")
+            pool = self.pool or threads
+            try:
                 futures = {pool.submit(stage, t): i for i, t in enumerate(tasks)}
                 try:
                     for fut in as_completed(futures):
@@ -417,6 +447,9 @@ class Workers:
                     for fut in futures:
                         fut.cancel()
                     raise
+            finally:
+                if threads is not None:
+                    threads.shutdown(wait=True)
             return results
         finally:
             bar.close()

@@ -34,6 +34,7 @@ class DISFlow(FlowEstimator):
     """OpenCV DIS optical flow (Kroeger et al. 2016): fast, no weights, the default ground truth."""
 
     name = "dis"
+    gil_free = True
 
     class Config(ComponentConfig):
         preset: Literal["ultrafast", "fast", "medium"] = Field("medium", description="DIS speed/quality preset.")
@@ -75,6 +76,7 @@ class FarnebackFlow(FlowEstimator):
     """OpenCV Farneback polynomial-expansion flow: slower than DIS, smooth."""
 
     name = "farneback"
+    gil_free = True
 
     class Config(ComponentConfig):
         pyr_scale: float = Field(0.5, gt=0, lt=1, description="Image scale between pyramid levels.")
