@@ -124,7 +124,7 @@ STAGES = {
 }
 
 
-def stage_times(folder: Path, cfg, flow: dict, n_clips: int, workers: int, replay) -> None:
+def stage_times(folder: Path, cfg, flow: dict, n_clips: int, workers: int, replay) -> tuple[float, float]:
     """CPU time (thread clock, no profiler) of each part of each stage, and of the rest of prepare, in ms per clip."""
     import threading
 
@@ -158,8 +158,11 @@ def stage_times(folder: Path, cfg, flow: dict, n_clips: int, workers: int, repla
     print(f"\nCPU ms per clip by stage part, {workers} worker(s), estimator replaced by a replay (thread clock)")
     for name, t in spent.items():
         print(f"  {name:<32}{1e3 * t / n_clips:>7.2f}")
-    print(f"  {'rest of prepare (main thread)':<32}{1e3 * (total - sum(spent.values()) / n_clips):>7.2f}")
+    rest = total - sum(spent.values()) / n_clips
+    print(f"  {'rest of prepare (main thread)':<32}{1e3 * rest:>7.2f}")
     print(f"  {'total o':<32}{1e3 * total:>7.2f}")
+    main = rest + (spent.get("stage 1 run", 0) + spent.get("stage 2 run", 0)) / n_clips
+    return total, main
 
 
 def profile(folder: Path, cfg, flow: dict, n_clips: int) -> None:
@@ -234,8 +237,15 @@ def main() -> None:
             f"2w/1w <= 2(d+o1)/(d+o2) {2 * (d + o1) / (d + o2):.2f}"
         )
         if args.profile:
-            for w in (1, 2):
-                stage_times(tmp, cfg, flow, n, w, REPLAY)
+            _, main1 = stage_times(tmp, cfg, flow, n, 1, REPLAY)
+            stage_times(tmp, cfg, flow, n, 2, REPLAY)
+            de = one - o1  # the estimator's CPU time inside prepare (DIS converts each frame to grey once there)
+            print(
+                f"\nidle 2-core prediction: estimator in prepare {1e3 * de:.2f} ms/clip; 1 worker's main thread "
+                f"{1e3 * (de + main1):.2f} (the helper's work beside it) -> 1w/bare ~ {d / (de + main1):.2f}; "
+                f"2w/bare ~ {2 * d / (de + o2):.2f}; 2w/1w ~ {2 * (de + main1) / (de + o2):.2f} "
+                "(upper bounds: no start-up, no imbalance)"
+            )
             profile(tmp, cfg, flow, n)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -131,7 +131,7 @@ def inspect_cmd(path):
     help="Paper Table 4 stride/interval preset.",
 )
 @click.option("--size", type=int, default=None, help="Frame size in pixels (default 64).")
-@click.option("--workers", type=int, default=None, help="Worker processes (default 2).")
+@click.option("--workers", type=int, default=None, help="Parallel workers (default 2).")
 @click.option("--camera", default=None, help="Camera to use (default: each episode's first).")
 @click.option("--strict", is_flag=True, help="Stop at the first bad episode.")
 @config_options

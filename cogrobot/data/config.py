@@ -44,7 +44,9 @@ class DataConfig(BaseModel):
     min_motion: float = Field(
         0.5, ge=0, description="Drop clips whose mean flow magnitude to the last frame is below this many pixels."
     )
-    workers: int = Field(2, ge=1, description="Worker processes that compute flow in parallel.")
+    workers: int = Field(
+        2, ge=1, description="Workers that compute flow in parallel (threads; processes for torch estimators)."
+    )
     strict: bool = Field(False, description="Stop at the first bad episode instead of skipping and counting it.")
     seed: int = Field(0, description="Seed of the episode train/validation split.")
 

@@ -11,7 +11,7 @@
     DIR/<split>/instruction_id.npy    (N,) int32             index into manifest instructions
     DIR/<split>/max_mag.npy           (N,) float32           flow normaliser of each clip (pixels)
     DIR/<split>/motion.npy            (N,) float32           mean |f_{0->F-1}| of each clip (pixels)
-    DIR/work/<hash>/                  per-episode shards (frames, int16 flow, meta): the resumable unit of work
+    DIR/work/<hash>/                  per-episode shards (frames, |flow|, wheel index, meta): the unit of resume
 
 Arrays are plain ``.npy`` files read with ``mmap_mode="r"``: a loader touches only the clips it reads
 and decodes no video. The manifest is written last, so a folder without one is never read as done.
