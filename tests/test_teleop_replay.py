@@ -35,6 +35,7 @@ class FollowSim(Simulator):
 
     instruction = property(lambda self: self.tasks[self.config.task])
     embodiment = property(lambda self: "realman")
+    control_hz = property(lambda self: float(self.config.control_freq))
 
     def _obs(self):
         img = np.full((16, 16, 3), self.steps % 256, np.uint8)

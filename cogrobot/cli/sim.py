@@ -134,7 +134,7 @@ def render_cmd(sim_name, task, sets, out, seed, image_size):
 @click.option("--every", default=2, show_default=True, help="Keep every k-th frame.")
 def animate_cmd(sim_name, task, sets, out, seed, image_size, every):
     """Run the scripted expert once and write an animation of the demonstration."""
-    from cogrobot.sim.demos import fps_of, run_expert
+    from cogrobot.sim.demos import run_expert
     from cogrobot.sim.media import write_animation
 
     s = _build(sim_name, task, image_size, sets)
@@ -142,6 +142,6 @@ def animate_cmd(sim_name, task, sets, out, seed, image_size, every):
         roll = run_expert(s, seed, record=True)
     finally:
         s.close()
-    write_animation(out, roll.frames[::every], fps=fps_of(s) / every)
+    write_animation(out, roll.frames[::every], fps=s.control_hz / every)
     state = "success" if roll.success else f"failed ({roll.reason})"
     click.echo(f"{s.name}/{s.config.task} seed {seed}: {roll.steps} steps, {state} -> {out}")

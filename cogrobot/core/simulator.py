@@ -52,6 +52,11 @@ class Simulator(Component, ABC):
     def embodiment(self) -> str:
         """Name of the Embodiment plugin that describes this simulator's robot."""
 
+    @property
+    @abstractmethod
+    def control_hz(self) -> float:
+        """Control steps per simulated second (recorded episodes play back, and teleop retargets, at this rate)."""
+
     @abstractmethod
     def reset(self, seed: int) -> Observation:
         """Reset to the initial state drawn from ``seed``; the same seed gives the same state."""

@@ -144,6 +144,10 @@ class AlohaSim(Simulator):
     def embodiment(self) -> str:
         return "aloha"
 
+    @property
+    def control_hz(self) -> float:
+        return 1.0 / (PHYSICS_PER_STEP * float(self.model.opt.timestep))  # 50 Hz: 10 steps of 2 ms
+
     def reset(self, seed: int) -> Observation:
         mj, m, d = self._mj, self.model, self.data
         mj.mj_resetData(m, d)

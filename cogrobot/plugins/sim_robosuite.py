@@ -168,6 +168,10 @@ class RobosuiteSim(Simulator):
         return TASKS[self.config.task][1]
 
     @property
+    def control_hz(self) -> float:
+        return float(self.config.control_freq)
+
+    @property
     def embodiment(self) -> str:
         return (
             "panda-pair"

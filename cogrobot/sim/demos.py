@@ -30,11 +30,6 @@ class Rollout:
     frames: list[np.ndarray] = field(default_factory=list)
 
 
-def fps_of(sim) -> float:
-    """Control steps per second of a simulator (robosuite: control_freq; aloha: 50)."""
-    return float(getattr(sim.config, "control_freq", 50))
-
-
 def run_expert(sim, seed: int, record: bool = True) -> Rollout:
     """Reset ``sim`` to ``seed`` and run its expert to the end of the plan or the horizon."""
     t0 = time.perf_counter()
@@ -71,7 +66,7 @@ def run_expert(sim, seed: int, record: bool = True) -> Rollout:
             action=np.stack(actions),
             instruction=sim.instruction,
             embodiment=sim.embodiment,
-            fps=fps_of(sim),
+            fps=sim.control_hz,
             attrs={"sim": True, "simulator": sim.name, "task": sim.config.task, "seed": int(seed)},
         )
     return Rollout(

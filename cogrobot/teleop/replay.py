@@ -43,9 +43,8 @@ def select_samples(recording: Recording, config: TeleopConfig, sim: Simulator | 
         return samples[:: config.stride], recording.rate_hz / config.stride
     if sim is None:
         return list(samples), recording.rate_hz
-    from cogrobot.sim.demos import fps_of
 
-    hz = fps_of(sim)
+    hz = sim.control_hz
     t = np.array([s.t for s in samples])
     ticks = t[0] + np.arange(int(np.floor((t[-1] - t[0]) * hz + 1e-9)) + 1) / hz
     idx = np.clip(np.searchsorted(t, ticks), 1, len(t) - 1) if len(t) > 1 else np.zeros(len(ticks), int)
