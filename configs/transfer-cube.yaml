@@ -7,7 +7,7 @@ seed: 0
 episodes: {source: folder, path: data/demos/transfer-cube}
 flow: {type: dis}
 text_encoder: {type: minilm}
-generator: {type: dit-small, size: small, prediction_type: sample}
+generator: {type: dit-small, size: small, prediction_type: sample, first_frame_pixels: true}
 conditioner: {type: concat}
 data: {size: 64, num_frames: 17, val_fraction: 0.1}
 train:

@@ -8,7 +8,8 @@ simulator: {type: aloha, task: transfer-cube, image_size: 64}   # the handover t
 episodes: {source: simulate, count: 12}                       # scripted-expert demonstrations
 flow: {type: dis}                                             # OpenCV DIS ground-truth flow
 text_encoder: {type: minilm}                                  # offline all-MiniLM-L6-v2 tokens
-generator: {type: dit-small, size: small, prediction_type: sample}  # latent DiT + causal AE; x0 target (docs/models.md)
+# latent DiT + causal AE; x0 target; the first frame's pixels beside its latent (docs/models.md)
+generator: {type: dit-small, size: small, prediction_type: sample, first_frame_pixels: true}
 conditioner: {type: concat}                                   # the paper's flow conditioning; `none` = SFT
 data: {size: 64, num_frames: 17, val_fraction: 0.2}          # stride 4, interval 2 unless a preset says otherwise
 train:
