@@ -186,30 +186,36 @@ def _pick(n_total: int, n: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, min(n, n_total))})
 
 
-def stage_evaluate(ctx, out: Path) -> dict:
-    """Generate every chosen validation clip from its first frame and instruction; score it."""
+def score_video_run(
+    run_dir, data_dir, *, clips: int, seed: int, steps: int, eval_config=None, keep_samples: int = 0
+) -> tuple[dict, dict, str]:
+    """Generate ``clips`` evenly spaced validation clips of ``data_dir`` with ``run_dir``'s models; score them.
+
+    Clip i is planned with noise seed ``seed + i``. Returns the metrics dict, the first
+    ``keep_samples`` clips' arrays (ids, text, gt, gt_flow, gen_flow, pred) and the video task.
+    """
     import torch
 
     from cogrobot.control.planner import VideoPlanner, to_uint8
     from cogrobot.data.dataset import PreparedDataset
     from cogrobot.data.store import load_normalizer
-    from cogrobot.eval.evaluate import VideoEvaluator, write_metrics
+    from cogrobot.eval.evaluate import VideoEvaluator
     from cogrobot.train.predict import load_run
 
-    data_dir = ctx.results["prepare"]["out"]
     val = PreparedDataset(data_dir, "val")
     if len(val) == 0:
         raise DataError(f"{data_dir}: the validation split has no clips; raise data.val_fraction or add episodes")
-    _attach(ctx, ctx.run_dir, "autoencoder", "text-to-flow")
-    models = load_run(ctx.run_dir)
-    planner = VideoPlanner(models["text_encoder"], models["video"], models["flow"], steps=ctx.config.sampling.steps)
+    models = load_run(run_dir)
+    if models["video"] is None:
+        raise ConfigError(f"{run_dir}: no video model (train/flow-to-video or train/sft) to score")
+    planner = VideoPlanner(models["text_encoder"], models["video"], models["flow"], steps=steps)
     norm = load_normalizer(data_dir)
-    evaluator = VideoEvaluator(ctx.config.eval)
+    evaluator = VideoEvaluator(eval_config)
     keep = {k: [] for k in ("ids", "text", "gt", "gt_flow", "gen_flow", "pred")}
-    for n, i in enumerate(_pick(len(val), ctx.config.sampling.clips)):
+    for n, i in enumerate(_pick(len(val), clips)):
         item = val[i]
         gt, gt_flow = to_uint8(item["video"][None]), to_uint8(item["flow_video"][None])  # (F, H, W, 3) uint8
-        planner.reset(ctx.config.seed + i, None)
+        planner.reset(seed + i, None)
         plan = planner.plan(gt[0], item["instruction"], 0)
         mag = float(item["flow_max_mag"])
         flow_gt = norm.decode(gt_flow, mag)[None]
@@ -227,21 +233,34 @@ def stage_evaluate(ctx, out: Path) -> dict:
         evaluator.update(
             chw(plan.frames), chw(gt), flow_pred, flow_gt, [cid], pred_from_gt_flow=oracle, reconstruction=recon
         )
-        if n < ctx.config.sampling.report_samples:
+        if n < keep_samples:
             for k, v in zip(keep, (cid, item["instruction"], gt, gt_flow, plan.flow_video, plan.frames)):
                 keep[k].append(v)
-    result = evaluator.result()
+    return evaluator.result(), keep, models["video_task"]
+
+
+def stage_evaluate(ctx, out: Path) -> dict:
+    """Generate every chosen validation clip from its first frame and instruction; score it."""
+    from cogrobot.eval.evaluate import write_metrics
+
+    data_dir = ctx.results["prepare"]["out"]
+    _attach(ctx, ctx.run_dir, "autoencoder", "text-to-flow")
+    s = ctx.config.sampling
+    result, keep, video_task = score_video_run(
+        ctx.run_dir,
+        data_dir,
+        clips=s.clips,
+        seed=ctx.config.seed,
+        steps=s.steps,
+        eval_config=ctx.config.eval,
+        keep_samples=s.report_samples,
+    )
     write_metrics(ctx.run_dir, result)
     arrays = {
         f"{k}_{j}": v for k in ("gt", "gt_flow", "gen_flow", "pred") for j, v in enumerate(keep[k]) if v is not None
     }
     np.savez_compressed(out / "samples.npz", **arrays)
-    summary = {
-        "clips": len(evaluator.ids),
-        "ids": keep["ids"],
-        "text": keep["text"],
-        "video_task": models["video_task"],
-    }
+    summary = {"clips": len(result["clips"]), "ids": keep["ids"], "text": keep["text"], "video_task": video_task}
     for name, entry in result.get("metrics", {}).items():
         summary[name] = entry.get("mean", entry.get("value"))
     return summary

@@ -279,3 +279,22 @@ def test_eval_flow_scores_generated_flow_against_zero_flow(tmp_path, run, data):
     assert gif.shape[0] == frames  # one GIF frame per clip frame
     bad = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--preview", str(tmp_path / "x.jpg")])
     assert bad.exit_code != 0 and "give a .png or .gif" in bad.output
+
+
+def test_eval_video_scores_a_run_trained_stage_by_stage(tmp_path, run, data):
+    from cogrobot.data.dataset import PreparedDataset
+    from cogrobot.io import read_json
+
+    res = CliRunner().invoke(main, ["eval-video", "--run", str(run), "--clips", "2", "--steps", "2"])
+    assert res.exit_code == 0, res.output
+    assert res.output.startswith("flow-to-video: 2 clips") and "| Metric |" in res.output
+    metrics = read_json(run / "metrics.json")
+    assert metrics["n_clips"] == min(2, len(PreparedDataset(data, "val")))
+    m = metrics["metrics"]
+    assert m["psnr"]["available"] and m["psnr"]["n"] == metrics["n_clips"]
+    assert m["epe"]["available"] and m["psnr_gt_flow"]["available"]  # text-to-flow's flow, and the GT-flow clip
+    assert (run / "metrics.md").read_text().startswith("| Metric |")
+    empty = tmp_path / "empty"
+    (empty / "train" / "autoencoder").mkdir(parents=True)
+    bad = CliRunner().invoke(main, ["eval-video", "--run", str(empty)])
+    assert bad.exit_code == 2 and "no video model" in bad.output and len(bad.output.strip().splitlines()) == 1

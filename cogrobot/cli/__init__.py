@@ -23,6 +23,7 @@ COMMANDS = {
     "eval": "cogrobot.cli.eval:eval_cmd",
     "eval-table": "cogrobot.cli.eval:eval_table",
     "eval-flow": "cogrobot.cli.eval:eval_flow",
+    "eval-video": "cogrobot.cli.eval:eval_video",
     "data": "cogrobot.cli.data:data",
     "train": "cogrobot.cli.train:train",
     "predict": "cogrobot.cli.predict:predict",

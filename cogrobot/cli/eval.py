@@ -161,6 +161,55 @@ def eval_table(evals, labels, out):
         write_text(out, table)
 
 
+@click.command("eval-video")
+@click.option(
+    "--run",
+    "run_dir",
+    required=True,
+    type=click.Path(exists=True, file_okay=False),
+    help="Run with a video model (train/flow-to-video, with train/text-to-flow, or train/sft).",
+)
+@click.option(
+    "--data",
+    "data_dir",
+    default=None,
+    type=click.Path(exists=True, file_okay=False),
+    help="Prepared dataset (default: the one the run's video model trained on).",
+)
+@click.option("--clips", default=16, show_default=True, type=click.IntRange(1), help="Validation clips, evenly spaced.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Sampling noise seed (clip i uses seed + i).")
+@click.option("--steps", default=10, show_default=True, type=click.IntRange(1), help="DDIM steps per generated video.")
+def eval_video(run_dir, data_dir, clips, seed, steps):
+    """Video metrics of a run trained stage by stage (`cogrobot train ...`), as `cogrobot run` scores its own.
+
+    Plans each clip from its first frame and instruction (text-to-flow then flow-to-video, or sft),
+    scores PSNR/SSIM/LPIPS/FVD, flow EPE against zero flow, a still frame, the autoencoder's ceiling and,
+    for flow-to-video, the clip from the ground-truth flow; writes RUN/metrics.json and metrics.md.
+    LPIPS/FVD weights come from the `eval` section of the video model's run.yaml.
+    """
+    from cogrobot.config import RunConfig, read_yaml
+    from cogrobot.core.errors import ConfigError
+    from cogrobot.eval.evaluate import markdown_table, write_metrics
+    from cogrobot.experiment import score_video_run
+    from cogrobot.io import read_json
+
+    task = next((t for t in ("flow-to-video", "sft") if (Path(run_dir) / "train" / t / "model").is_dir()), None)
+    if task is None:
+        raise ConfigError(f"{run_dir}: no video model (train/flow-to-video/model or train/sft/model)")
+    config = RunConfig.model_validate(read_yaml(Path(run_dir) / "train" / task / "run.yaml"))
+    if data_dir is None:
+        data_dir = read_json(Path(run_dir) / "train" / task / "data.json")["data_dir"]
+        if not Path(data_dir).is_dir():
+            raise ConfigError(f"{run_dir}: its training data {data_dir} is gone; give --data")
+    result, _, video_task = score_video_run(
+        run_dir, data_dir, clips=clips, seed=seed, steps=steps, eval_config=config.eval
+    )
+    path = write_metrics(run_dir, result)
+    click.echo(f"{video_task}: {len(result['clips'])} clips of {data_dir} (val), seed {seed}, {steps} DDIM steps")
+    click.echo(markdown_table(result), nl=False)
+    click.echo(f"wrote {path} and metrics.md")
+
+
 @click.command("eval-flow")
 @click.option(
     "--run",
