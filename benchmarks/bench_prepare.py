@@ -33,22 +33,29 @@ def make_episodes(folder: Path, n: int, steps: int, size: int) -> None:
         )
 
 
-def bare_rate(folder: Path, cfg, flow: dict) -> tuple[float, int]:
-    """Clips/s of the estimator alone on the very clips prepare cuts (frames loaded beforehand)."""
-    import cv2
-    import torch
-
+def cut_clips(folder: Path, cfg) -> list:
+    """The (17, S, S, 3) clips prepare cuts from the episodes in ``folder``, frames loaded and resized."""
     from cogrobot.data.clips import clip_indices, clip_starts, resize_frames
     from cogrobot.data.episodes import list_episodes, read_episode
-    from cogrobot.registry import get_registry
 
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
     clips = []
     for p in list_episodes(folder):
         frames = resize_frames(read_episode(p).camera(), cfg.size)
         for s in clip_starts(len(frames), cfg.num_frames, cfg.interval, cfg.stride):
             clips.append(frames[clip_indices(s, cfg.num_frames, cfg.interval)])
+    return clips
+
+
+def bare_rate(folder: Path, cfg, flow: dict) -> tuple[float, int]:
+    """Clips/s of the estimator alone on the very clips prepare cuts (frames loaded beforehand)."""
+    import cv2
+    import torch
+
+    from cogrobot.registry import get_registry
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    clips = cut_clips(folder, cfg)
     spec = dict(flow)
     est = get_registry().build("flow", spec.pop("type"), spec)
     est.from_first(clips[0])  # warm-up

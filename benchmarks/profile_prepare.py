@@ -28,7 +28,7 @@ from pathlib import Path
 
 REPLAY = None
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_prepare import make_episodes  # noqa: E402
+from bench_prepare import cut_clips, make_episodes  # noqa: E402
 
 
 def _cpu() -> float:
@@ -41,17 +41,11 @@ def bare_cpu(folder: Path, cfg, flow: dict, repeat: int) -> tuple[float, int]:
     import cv2
     import torch
 
-    from cogrobot.data.clips import clip_indices, clip_starts, resize_frames
-    from cogrobot.data.episodes import list_episodes, read_episode
     from cogrobot.registry import get_registry
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    clips = []
-    for p in list_episodes(folder):
-        frames = resize_frames(read_episode(p).camera(), cfg.size)
-        for s in clip_starts(len(frames), cfg.num_frames, cfg.interval, cfg.stride):
-            clips.append(frames[clip_indices(s, cfg.num_frames, cfg.interval)])
+    clips = cut_clips(folder, cfg)
     spec = dict(flow)
     est = get_registry().build("flow", spec.pop("type"), spec)
     global REPLAY
