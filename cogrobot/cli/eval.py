@@ -258,6 +258,8 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out, preview, previe
     from cogrobot.io import write_json
     from cogrobot.train.predict import load_run
 
+    if preview and Path(preview).suffix.lower() not in (".png", ".gif"):
+        raise ConfigError(f"--preview {preview}: give a .png or .gif file")
     models = load_run(run_dir)
     gen, encoder = models["flow"], models["text_encoder"]
     if gen is None:
@@ -273,8 +275,6 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out, preview, previe
         raise DataError(f"{data_dir}: split '{split}' has no clips")
     norm = load_normalizer(data_dir)
     picked = list(range(len(ds))) if not clips else sorted({int(round(x)) for x in np.linspace(0, len(ds) - 1, clips)})
-    if preview and Path(preview).suffix.lower() not in (".png", ".gif"):
-        raise ConfigError(f"--preview {preview}: give a .png or .gif file")
     shown = {picked[int(round(x))] for x in np.linspace(0, len(picked) - 1, min(preview_clips, len(picked)))}
     panels = []  # (index, RGB clip, ground-truth flow video, generated flow video), uint8 (F, H, W, 3)
     epe, zero, floor, where = [], [], [], []
