@@ -120,7 +120,7 @@ class DitSmall(LatentDiffusionGenerator):
 
     @property
     def condition_tag(self) -> str:
-        """What besides the autoencoder shapes :meth:`first_frame_condition` (keys the latent cache)."""
+        """``first_frame_pixels`` when the frame's pixels join its InP latent (their cache entries differ)."""
         return "first_frame_pixels" if self.config.first_frame_pixels else ""
 
     @torch.no_grad()

@@ -102,6 +102,14 @@ class LatentDiffusionGenerator(VideoGenerator):
         """(C, F', h, w) of one clip's latent."""
 
     @property
+    def condition_tag(self) -> str:
+        """Besides the autoencoder's weights, what shapes :meth:`first_frame_condition` ("" for the InP part alone).
+
+        The latent cache keys its first-frame latents by it; a subclass that adds to the condition says so here.
+        """
+        return ""
+
+    @property
     def first_frame_mask_value(self) -> float:
         """Value of the mask channel on the known latent frame (CogVideoX-Fun uses the VAE scaling factor)."""
         return 1.0

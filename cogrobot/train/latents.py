@@ -49,9 +49,8 @@ def autoencoder_digest(generator) -> str:
 
 def cache_key(generator, content_hash: str, split: str) -> str:
     text = f"{FORMAT}|{type(generator).__name__}|{autoencoder_digest(generator)}|{content_hash}|{split}"
-    tag = getattr(generator, "condition_tag", "")  # e.g. dit-small's first_frame_pixels: other first_frame latents
-    if tag:
-        text += f"|{tag}"
+    if generator.condition_tag:  # e.g. dit-small's first_frame_pixels: other first-frame latents, same autoencoder
+        text += f"|{generator.condition_tag}"
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
