@@ -161,6 +161,17 @@ def eval_table(evals, labels, out):
         write_text(out, table)
 
 
+def _trained_on(run_dir, task: str) -> str:
+    """The prepared dataset ``task`` of ``run_dir`` trained on (its data.json), which must still exist."""
+    from cogrobot.core.errors import ConfigError
+    from cogrobot.io import read_json
+
+    data_dir = read_json(Path(run_dir) / "train" / task / "data.json")["data_dir"]
+    if not Path(data_dir).is_dir():
+        raise ConfigError(f"{run_dir}: its training data {data_dir} is gone; give --data")
+    return data_dir
+
+
 @click.command("eval-video")
 @click.option(
     "--run",
@@ -191,16 +202,12 @@ def eval_video(run_dir, data_dir, clips, seed, steps):
     from cogrobot.core.errors import ConfigError
     from cogrobot.eval.evaluate import markdown_table, write_metrics
     from cogrobot.experiment import score_video_run
-    from cogrobot.io import read_json
 
     task = next((t for t in ("flow-to-video", "sft") if (Path(run_dir) / "train" / t / "model").is_dir()), None)
     if task is None:
         raise ConfigError(f"{run_dir}: no video model (train/flow-to-video/model or train/sft/model)")
     config = RunConfig.model_validate(read_yaml(Path(run_dir) / "train" / task / "run.yaml"))
-    if data_dir is None:
-        data_dir = read_json(Path(run_dir) / "train" / task / "data.json")["data_dir"]
-        if not Path(data_dir).is_dir():
-            raise ConfigError(f"{run_dir}: its training data {data_dir} is gone; give --data")
+    data_dir = data_dir or _trained_on(run_dir, task)
     result, _, video_task = score_video_run(
         run_dir, data_dir, clips=clips, seed=seed, steps=steps, eval_config=config.eval
     )
@@ -264,12 +271,7 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out, preview, previe
     gen, encoder = models["flow"], models["text_encoder"]
     if gen is None:
         raise ConfigError(f"{run_dir}: no text-to-flow model (train/text-to-flow/model)")
-    if data_dir is None:
-        from cogrobot.io import read_json
-
-        data_dir = read_json(Path(run_dir) / "train" / "text-to-flow" / "data.json")["data_dir"]
-        if not Path(data_dir).is_dir():
-            raise ConfigError(f"{run_dir}: its training data {data_dir} is gone; give --data")
+    data_dir = data_dir or _trained_on(run_dir, "text-to-flow")
     ds = PreparedDataset(data_dir, split)
     if len(ds) == 0:
         raise DataError(f"{data_dir}: split '{split}' has no clips")
