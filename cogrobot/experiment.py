@@ -182,7 +182,8 @@ def stage_video(ctx, out: Path) -> dict:
     return _train(task, ctx, ctx.run_dir)
 
 
-def _pick(n_total: int, n: int) -> list[int]:
+def evenly_spaced(n_total: int, n: int) -> list[int]:
+    """Up to ``n`` distinct indices of ``range(n_total)``, evenly spaced from the first to the last."""
     return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, min(n, n_total))})
 
 
@@ -212,7 +213,7 @@ def score_video_run(
     norm = load_normalizer(data_dir)
     evaluator = VideoEvaluator(eval_config)
     keep = {k: [] for k in ("ids", "text", "gt", "gt_flow", "gen_flow", "pred")}
-    for n, i in enumerate(_pick(len(val), clips)):
+    for n, i in enumerate(evenly_spaced(len(val), clips)):
         item = val[i]
         gt, gt_flow = to_uint8(item["video"][None]), to_uint8(item["flow_video"][None])  # (F, H, W, 3) uint8
         planner.reset(seed + i, None)

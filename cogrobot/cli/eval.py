@@ -253,7 +253,6 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out, preview, previe
     (negative: the model beats predicting no motion) and the autoencoder's own EPE on the ground-truth
     flow video (the floor for any generator decoding with it).
     """
-    import numpy as np
     import torch
 
     from cogrobot.control.planner import to_uint8
@@ -262,6 +261,7 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out, preview, previe
     from cogrobot.data.store import load_normalizer
     from cogrobot.eval import metrics as M
     from cogrobot.eval.stats import summarize
+    from cogrobot.experiment import evenly_spaced
     from cogrobot.io import write_json
     from cogrobot.train.predict import load_run
 
@@ -276,8 +276,8 @@ def eval_flow(run_dir, data_dir, split, clips, seed, steps, out, preview, previe
     if len(ds) == 0:
         raise DataError(f"{data_dir}: split '{split}' has no clips")
     norm = load_normalizer(data_dir)
-    picked = list(range(len(ds))) if not clips else sorted({int(round(x)) for x in np.linspace(0, len(ds) - 1, clips)})
-    shown = {picked[int(round(x))] for x in np.linspace(0, len(picked) - 1, min(preview_clips, len(picked)))}
+    picked = evenly_spaced(len(ds), clips) if clips else list(range(len(ds)))
+    shown = {picked[j] for j in evenly_spaced(len(picked), preview_clips)}
     panels = []  # (index, RGB clip, ground-truth flow video, generated flow video), uint8 (F, H, W, 3)
     epe, zero, floor, where = [], [], [], []
     for i in picked:

@@ -35,12 +35,11 @@ def preview_dataset(
     frames, flows = np.asarray(a["frames"][idx]), np.asarray(a["flow_video"][idx])  # (k, F, S, S, 3)
     k, f = frames.shape[:2]
 
-    def tile(rows):  # list of rows, each a list of (S, S, 3) images -> one image with white gaps
-        return tile_images(rows, scale=scale)
-
     cols = np.linspace(0, f - 1, min(columns, f)).round().astype(int)
-    grid = tile([row for i in range(k) for row in ([frames[i, c] for c in cols], [flows[i, c] for c in cols])])
-    anim = np.stack([tile([[frames[i, t] for i in range(k)], [flows[i, t] for i in range(k)]]) for t in range(f)])
+    pairs = [([frames[i, c] for c in cols], [flows[i, c] for c in cols]) for i in range(k)]  # RGB row, flow row
+    grid = tile_images([row for pair in pairs for row in pair], scale=scale)
+    anim = [tile_images([list(frames[:, t]), list(flows[:, t])], scale=scale) for t in range(f)]
+    anim = np.stack(anim)
     out = Path(out)
     suffix = out.suffix.lower()
     if suffix not in (".png", ".gif", ".mp4"):
