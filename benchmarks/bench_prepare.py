@@ -84,6 +84,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="tiny sizes, to check the script runs")
     ap.add_argument("--episodes", type=int, default=None, help="number of synthetic episodes")
     ap.add_argument("--size", type=int, default=None, help="frame size")
+    ap.add_argument("--steps", type=int, default=None, help="steps per synthetic episode")
     ap.add_argument("--flows", default="dis,raft-small", help="comma-separated estimators")
     ap.add_argument("--device", default="cpu", help="torch device for raft-small, e.g. cuda")
     args = ap.parse_args()
@@ -91,7 +92,7 @@ def main() -> None:
 
     n_eps = args.episodes or (4 if args.quick else 8)
     size = args.size or (32 if args.quick else 64)
-    steps = 37 if args.quick else 61
+    steps = args.steps or (37 if args.quick else 61)
     cfg = DataConfig(size=size, val_fraction=0.0, min_motion=0.0)
     specs = {
         "dis": {"type": "dis"},

@@ -202,6 +202,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=61, help="steps per synthetic episode")
     ap.add_argument("--repeat", type=int, default=3, help="runs per measurement (the lowest CPU time counts)")
     ap.add_argument("--profile", action="store_true", help="also print a per-stage profile")
     args = ap.parse_args()
@@ -211,7 +212,7 @@ def main() -> None:
     flow = {"type": "dis"}
     tmp = Path(tempfile.mkdtemp(prefix="prof-eps-"))
     try:
-        make_episodes(tmp, args.episodes, 61, args.size * 2)
+        make_episodes(tmp, args.episodes, args.steps, args.size * 2)
         d, n = bare_cpu(tmp, cfg, flow, args.repeat)
         one, one_wall = pipeline_cpu(tmp, cfg, flow, 1, args.repeat)
         two, two_wall = pipeline_cpu(tmp, cfg, flow, 2, args.repeat)

@@ -164,6 +164,32 @@ def test_read_frames_reads_only_the_steps_asked_for(tmp_path, layout):
     np.testing.assert_array_equal(wrist, ep.images["wrist"][[0, 5, 10]])
 
 
+@pytest.mark.parametrize("inflater", ["libdeflate", "zlib"])
+def test_read_frames_inflates_our_chunks_and_reports_a_damaged_one(tmp_path, monkeypatch, inflater):
+    """Our one-gzip-chunk-per-frame files are inflated directly (libdeflate, or zlib without it); a damaged chunk is
+    a one-line error naming the file, whichever inflater met it first."""
+    import zlib
+
+    from cogrobot.data import importers
+    from cogrobot.data.episodes import read_frames
+
+    if inflater == "zlib":
+        monkeypatch.setattr(importers, "_inflater", lambda: ((lambda buf, size: zlib.decompress(buf)), (zlib.error,)))
+    ep = synthetic_episode(steps=10, size=16)
+    path = tmp_path / "ep.hdf5"
+    write_episode(path, ep)
+    frames, _ = read_frames(path, None, lambda n: np.array([0, 4, 9]))
+    np.testing.assert_array_equal(frames, ep.camera()[[0, 4, 9]])
+    with h5py.File(path, "r") as f:
+        info = f["observations/images/top"].id.get_chunk_info_by_coord((4, 0, 0, 0))
+    with open(path, "r+b") as fh:  # scramble the middle of frame 4's compressed chunk
+        fh.seek(info.byte_offset + info.size // 2)
+        fh.write(b"\xff" * 16)
+    np.testing.assert_array_equal(read_frames(path, None, lambda n: np.array([0, 9]))[0], ep.camera()[[0, 9]])
+    with pytest.raises(DataError, match=r"ep.hdf5: corrupt data"):
+        read_frames(path, None, lambda n: np.array([0, 4, 9]))
+
+
 def test_read_frames_validates_like_read_episode(tmp_path):
     from cogrobot.data.episodes import read_frames
 

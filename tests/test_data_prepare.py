@@ -181,6 +181,19 @@ def test_sampler_ranks_partition():
     assert json.dumps(list(ResumableBatchSampler(5, 2, shuffle=False))) == "[[0, 1], [2, 3], [4]]"
 
 
+def test_percentile_of_counts_is_np_percentile_of_the_values_it_counts():
+    """The dataset normaliser's percentile: from a histogram of magnitude codes, as np.percentile of the values."""
+    from cogrobot.data.clips import percentile_of_counts
+
+    rng = np.random.default_rng(0)
+    for values in (rng.integers(0, 700, 5000), np.array([3]), np.array([0, 0, 9]), rng.geometric(0.01, 999)):
+        counts = np.bincount(values, minlength=1 << 16)
+        for q in (0, 37.5, 95, 99, 100):
+            assert percentile_of_counts(counts, q) == pytest.approx(np.percentile(values, q), abs=1e-9)
+    with pytest.raises(ValueError, match="empty"):
+        percentile_of_counts(np.zeros(8, np.int64), 50)
+
+
 def test_presets_and_clip_geometry():
     from cogrobot.data.clips import clip_starts, split_episodes
     from cogrobot.data.config import DataConfig

@@ -92,6 +92,22 @@ def percentile(x: np.ndarray, q: float) -> float:
     return a + (b - a) * (pos - lo)
 
 
+def percentile_of_counts(counts: np.ndarray, q: float) -> float:
+    """``np.percentile`` of the integers ``v`` repeated ``counts[v]`` times (a histogram), without expanding it.
+
+    Linear interpolation between the two nearest ranks, as :func:`percentile`; memory is the
+    histogram's, however many values it counts (prepare's normaliser over a whole dataset).
+    """
+    cum = np.cumsum(np.asarray(counts, np.int64))
+    if not cum.size or cum[-1] == 0:
+        raise ValueError("percentile of an empty histogram")
+    pos = q / 100 * (int(cum[-1]) - 1)
+    lo = int(pos)
+    hi = min(lo + 1, int(cum[-1]) - 1)
+    a, b = (int(np.searchsorted(cum, r, side="right")) for r in (lo, hi))  # the value at each 0-based rank
+    return a + (b - a) * (pos - lo)
+
+
 def check_length(length: int, span: int, source: str) -> None:
     if length < span:
         raise DataError(f"{source}: episode has {length} steps, shorter than one clip ({span} steps)")

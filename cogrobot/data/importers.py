@@ -59,29 +59,41 @@ def _rows_at(data, steps: np.ndarray) -> np.ndarray:
     return data[int(steps[0]) : int(steps[-1]) + 1][steps - steps[0]]
 
 
+def _inflater():
+    """(inflate(buf, size) -> bytes, the errors it raises): libdeflate (about 2x zlib) when installed, else zlib."""
+    import zlib
+
+    try:
+        import deflate
+    except ImportError:  # a platform without its wheel: zlib does the same, slower
+        return (lambda buf, size: zlib.decompress(buf)), (zlib.error,)
+    return deflate.zlib_decompress, (deflate.DeflateError, zlib.error)
+
+
 def _raw_frames_at(data, steps: np.ndarray) -> np.ndarray:
     """Frames ``steps`` of a raw (T, H, W, 3) dataset.
 
     Our files (and ACT's) store one frame per chunk, plain or deflate-compressed: those chunks are
-    read directly and inflated here, without h5py's per-selection overhead. Any other layout or
-    filter, and any chunk that cannot be read so (e.g. never written), goes through h5py.
+    read directly and inflated here (by libdeflate, without the GIL), without h5py's per-selection
+    overhead. Any other layout or filter, and any chunk that cannot be read or inflated so (e.g. never
+    written, or damaged), goes through h5py, which fills unwritten chunks and reports real damage.
     """
-    import zlib
-
     from h5py import h5z
 
     shape, plist = data.shape[1:], data.id.get_create_plist()
     filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
     if not (data.dtype == np.uint8 and data.chunks == (1, *shape) and filters in ([], [h5z.FILTER_DEFLATE])):
         return np.asarray(_rows_at(data, steps), dtype=np.uint8)
+    inflate, errors = _inflater()
+    size = int(np.prod(shape))
     out = np.empty((len(steps), *shape), np.uint8)
     for k, t in enumerate(steps):
         try:
             mask, buf = data.id.read_direct_chunk((int(t), 0, 0, 0))
             if filters and not mask & 1:  # bit 0 set: this chunk was stored without the deflate filter
-                buf = zlib.decompress(buf)
+                buf = inflate(buf, size)
             out[k] = np.frombuffer(buf, np.uint8).reshape(shape)
-        except (OSError, ValueError, zlib.error):
+        except (OSError, ValueError, *errors):
             out[k] = data[int(t)]  # h5py's own path, which fills unwritten chunks and reports real damage
     return out
 

@@ -24,11 +24,12 @@ import numpy as np
 
 from cogrobot.core.errors import DataError
 from cogrobot.data import store
-from cogrobot.data.clips import percentile, split_episodes
+from cogrobot.data.clips import percentile_of_counts, split_episodes
 from cogrobot.data.config import DataConfig
 from cogrobot.data.episodes import list_episodes
 from cogrobot.data.workers import (
     INPUT_HASH,
+    MAG_SCALE,
     Workers,
     allocate,
     check_estimator,
@@ -42,8 +43,9 @@ from cogrobot.data.workers import (
 )
 from cogrobot.io import write_json
 
-#: In every shard's name: a change of the shard layout (v6: flow as magnitude + wheel index) never reuses old shards.
-SHARD_VERSION = 6
+#: In every shard's name: a change of the shard layout never reuses old shards (v6: flow as magnitude + wheel
+#: index; v7: magnitude samples as uint16 codes).
+SHARD_VERSION = 7
 
 
 def _flow_spec(flow) -> dict:
@@ -101,14 +103,15 @@ def _names(episodes) -> tuple[list[Path], list[str]]:
 def _select(cfg: DataConfig, good: list[str], shard_of: dict, split_of: dict) -> tuple[dict, dict, float]:
     """Low-motion filter and normaliser: (split -> kept parts, split -> filtered count, max_mag)."""
     parts = {s: [] for s in store.SPLITS}
-    samples, filtered = [], {s: 0 for s in store.SPLITS}
+    counts, filtered = np.zeros(1 << 16, np.int64), {s: 0 for s in store.SPLITS}  # histogram of magnitude codes
     for n in good:
         split = split_of[n]
         meta = read_meta(shard_of[n])
         motion = np.asarray(meta["motion"], np.float32)
         keep = motion >= cfg.min_motion
         if split == "train" and keep.any():
-            samples.append(read_samples(shard_of[n], meta)[keep].ravel())
+            b = np.bincount(read_samples(shard_of[n], meta)[keep].ravel())
+            counts[: b.size] += b
         filtered[split] += int((~keep).sum())
         if keep.any():
             parts[split].append(
@@ -125,8 +128,8 @@ def _select(cfg: DataConfig, good: list[str], shard_of: dict, split_of: dict) ->
             )
     if cfg.flow_max_mag:
         max_mag = float(cfg.flow_max_mag)
-    elif samples:
-        max_mag = max(percentile(np.concatenate(samples), cfg.flow_percentile), 1e-3)
+    elif counts.any():
+        max_mag = max(percentile_of_counts(counts, cfg.flow_percentile) / MAG_SCALE, 1e-3)
     else:
         max_mag = 1.0
     return parts, filtered, max_mag

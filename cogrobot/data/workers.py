@@ -150,8 +150,8 @@ def read_meta(shard: str | Path) -> dict:
 
 
 def read_samples(shard: str | Path, meta: dict) -> np.ndarray:
-    """(N, k) float32 flow-magnitude samples of a shard's clips (for the dataset percentile)."""
-    return _read_npy(Path(shard) / "samples.npy", np.float32, tuple(meta["samples_shape"]))
+    """(N, k) uint16 flow-magnitude samples of a shard's clips in 1/MAG_SCALE px (for the dataset percentile)."""
+    return _read_npy(Path(shard) / "samples.npy", np.uint16, tuple(meta["samples_shape"]))
 
 
 class Stage:
@@ -203,9 +203,9 @@ def _compute_flow(task: dict, loaded) -> dict:
     (N, F - 1, S, S) uint16 |f_{0->i}| in 1/MAG_SCALE px and ``wheel.npy`` (N, F - 1, S, S) uint16, the
     colour-wheel index of its direction (see :func:`~cogrobot.data.flowviz.flow_polar`): all a flow
     video needs besides the normaliser, streamed clip by clip so a long episode never sits in
-    memory; ``samples.npy`` (N, k) float32 magnitude samples; ``meta.json`` with the steps, clip
-    starts, motion, per-clip maximum, instruction and the frames' digest. It is built in a temp
-    folder and renamed into place.
+    memory; ``samples.npy`` (N, k) uint16 magnitudes of every k-th pixel (for the dataset percentile);
+    ``meta.json`` with the steps, clip starts, motion, per-clip maximum, instruction and the frames'
+    digest. It is built in a temp folder and renamed into place.
     """
     from cogrobot.data.flowviz import flow_polar
 
@@ -230,11 +230,12 @@ def _compute_flow(task: dict, loaded) -> dict:
             reach = mag.reshape(f - 1, -1).max(0)  # the largest |f_{0->i}| each pixel reaches
             motion.append(motion_of(reach=reach))
             clip_max.append(float(reach.max()))
-            samples.append(mag.reshape(-1)[:: max(1, mag.size // 4096)].copy())  # every k-th pixel, for the percentile
             mag *= MAG_SCALE
             if clip_max[-1] * MAG_SCALE > 65535:
                 np.minimum(mag, 65535, out=mag)
-            fm.write(np.rint(mag, out=mag).astype(np.uint16).data)
+            codes = np.rint(mag, out=mag).astype(np.uint16)
+            samples.append(codes.reshape(-1)[:: max(1, codes.size // 4096)].copy())  # every k-th pixel
+            fm.write(codes.data)
             fw.write(wheel.data)
     samples = np.stack(samples)
     _write_npy(tmp / "samples.npy", samples)
