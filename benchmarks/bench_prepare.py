@@ -8,7 +8,13 @@ prepare's helper thread reads the next episode and hashes written rows beside th
 docs/data.md), so "1 worker" is one estimator thread, not one core: the 2 / 1 ratio keeps that
 honest. raft-small uses random weights here: its speed does not depend on the weights' values.
 
-    .venv/bin/python benchmarks/bench_prepare.py            # 8 episodes, 64x64 (the reported numbers)
+The synthetic episodes have 155 steps (the length of the shortest demonstrations the simulators
+write here, two-arm-lift's; transfer-cube's have 310) with 128 px frames resized to 64 px: 16 of
+them for dis (496 clips, so a run lasts seconds, not a fraction of one), 2 for raft-small (62 clips;
+it is 200 times slower per clip). ``--steps 61 --episodes 8`` is the workload of the first reports
+(64 dis clips of episodes shorter than any real one, so per-episode costs weigh 4 times as much).
+
+    .venv/bin/python benchmarks/bench_prepare.py            # the reported numbers
     .venv/bin/python benchmarks/bench_prepare.py --quick    # tiny sizes: checks that it runs
 
 Run on an idle machine: on a shared CPU the ratios, not the absolute rates, are the meaningful part.
@@ -21,6 +27,8 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 
 def make_episodes(folder: Path, n: int, steps: int, size: int) -> None:
@@ -82,38 +90,58 @@ def pipeline_rate(folder: Path, cfg, flow: dict, workers: int) -> tuple[float, i
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, to check the script runs")
-    ap.add_argument("--episodes", type=int, default=None, help="number of synthetic episodes")
+    ap.add_argument("--episodes", type=int, default=None, help="synthetic episodes for dis (raft-small: 1/8 of them)")
     ap.add_argument("--size", type=int, default=None, help="frame size")
     ap.add_argument("--steps", type=int, default=None, help="steps per synthetic episode")
     ap.add_argument("--flows", default="dis,raft-small", help="comma-separated estimators")
     ap.add_argument("--device", default="cpu", help="torch device for raft-small, e.g. cuda")
+    ap.add_argument(
+        "--rounds", type=int, default=None, help="bare / 1w / 2w rounds per estimator (dis 3, raft-small 1)"
+    )
     args = ap.parse_args()
     from cogrobot.data.config import DataConfig
 
-    n_eps = args.episodes or (4 if args.quick else 8)
+    n_eps = args.episodes or (4 if args.quick else 16)
     size = args.size or (32 if args.quick else 64)
-    steps = args.steps or (37 if args.quick else 61)
+    steps = args.steps or (37 if args.quick else 155)
     cfg = DataConfig(size=size, val_fraction=0.0, min_motion=0.0)
     specs = {
-        "dis": {"type": "dis"},
-        "raft-small": {
-            "type": "raft-small",
-            "random_init": True,
-            "num_flow_updates": 2 if args.quick else 12,
-            "device": args.device,
-        },
+        "dis": ({"type": "dis"}, n_eps),
+        "raft-small": (
+            {
+                "type": "raft-small",
+                "random_init": True,
+                "num_flow_updates": 2 if args.quick else 12,
+                "device": args.device,
+            },
+            max(1, n_eps // 8),
+        ),
     }
     tmp = Path(tempfile.mkdtemp(prefix="bench-eps-"))
     try:
-        make_episodes(tmp, n_eps, steps, size * 2)
-        print(f"{n_eps} episodes x {steps} steps, frames {size * 2}px -> {size}px, 17-frame clips")
-        print(f"{'flow':<11}{'clips':>6}{'bare/s':>9}{'1w/s':>9}{'2w/s':>9}{'1w/bare':>9}{'2w/1w':>8}")
+        (tmp / "all").mkdir()
+        make_episodes(tmp / "all", n_eps, steps, size * 2)
+        print(f"synthetic episodes x {steps} steps, frames {size * 2}px -> {size}px, 17-frame clips")
+        print(f"{'flow':<11}{'eps':>4}{'clips':>6}{'bare/s':>9}{'1w/s':>9}{'2w/s':>9}{'1w/bare':>9}{'2w/1w':>8}")
         for name in args.flows.split(","):
-            flow = specs[name]
-            bare, n = bare_rate(tmp, cfg, flow)
-            one, _ = pipeline_rate(tmp, cfg, flow, 1)
-            two, _ = pipeline_rate(tmp, cfg, flow, 2)
-            print(f"{name:<11}{n:>6}{bare:>9.2f}{one:>9.2f}{two:>9.2f}{one / bare:>9.2f}{two / one:>8.2f}")
+            flow, k = specs[name]
+            folder = tmp / "all" if k == n_eps else tmp / name  # a subset: links to the first k episodes
+            if not folder.exists():
+                folder.mkdir()
+                for p in sorted((tmp / "all").glob("ep*.hdf5"))[:k]:
+                    (folder / p.name).symlink_to(p)
+            rows = []
+            for _ in range(args.rounds or (3 if name == "dis" and not args.quick else 1)):
+                bare, n = bare_rate(folder, cfg, flow)
+                one, _ = pipeline_rate(folder, cfg, flow, 1)
+                two, _ = pipeline_rate(folder, cfg, flow, 2)
+                rows.append((bare, one, two, one / bare, two / one))
+                print(f"{name:<11}{k:>4}{n:>6}" + "".join(f"{v:>9.2f}" for v in rows[-1][:4]) + f"{rows[-1][4]:>8.2f}")
+            if len(rows) > 1:  # the median of each column over the rounds, and the ratios' range
+                med = np.median(np.asarray(rows), axis=0)
+                lo, hi = np.min(rows, axis=0), np.max(rows, axis=0)
+                print(f"{'  median':<21}" + "".join(f"{v:>9.2f}" for v in med[:4]) + f"{med[4]:>8.2f}")
+                print(f"  over {len(rows)} rounds: 1w/bare {lo[3]:.2f}-{hi[3]:.2f}, 2w/1w {lo[4]:.2f}-{hi[4]:.2f}")
         print("targets: 1w/bare >= 0.85, 2w/1w >= 1.7 (on 2 idle cores)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

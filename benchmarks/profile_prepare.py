@@ -109,7 +109,14 @@ def _pipeline_cpu(folder: Path, cfg, flow: dict, workers: int, repeat: int) -> t
 #: Stage -> substrings of cProfile's "file:line(function)" keys; the first match wins, the rest is "other".
 STAGES = {
     "estimator (DIS calc + gray)": ["calc'", "cvtColor", "from_first", "flow_opencv"],
-    "read + inflate (h5py, zlib)": ["zlib", "read_direct_chunk", "h5py", "episodes.py", "importers.py"],
+    "read + inflate (h5py, libdeflate)": [
+        "deflate",
+        "zlib",
+        "read_direct_chunk",
+        "h5py",
+        "episodes.py",
+        "importers.py",
+    ],
     "resize": ["resize"],
     "flow encode (video)": ["cartToPolar", "flowviz", "multiply", "take'", "numpy.ufunc' objects>", "minimum"],
     "hash (inputs + rows)": ["sha256", "blake2", "sha1", "hexdigest", "update' of '_hashlib", "hash_files"],
@@ -200,9 +207,9 @@ def profile(folder: Path, cfg, flow: dict, n_clips: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--size", type=int, default=64)
-    ap.add_argument("--steps", type=int, default=61, help="steps per synthetic episode")
+    ap.add_argument("--steps", type=int, default=155, help="steps per synthetic episode (bench_prepare's)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per measurement (the lowest CPU time counts)")
     ap.add_argument("--profile", action="store_true", help="also print a per-stage profile")
     args = ap.parse_args()

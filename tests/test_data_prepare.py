@@ -269,3 +269,26 @@ def test_killed_prepare_resumes(prepared, tmp_path):
     resumed = prepare_dataset(eps, out, CFG, progress=False)
     assert resumed["reused_shards"] >= done_before and resumed["content_hash"] == summary["content_hash"]
     assert not list(out.glob(".staging-*")) and not list((out / "work").glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("mode", ["pwritev", "short", "none"])
+def test_pwritev_writes_the_views_in_order(tmp_path, monkeypatch, mode):
+    """Stage 2 writes clip frames straight from the shard's frames; short writes and systems without pwritev too."""
+    import os
+
+    from cogrobot.data import workers
+
+    views = [memoryview(np.full(n, i, np.uint8)).cast("B") for i, n in enumerate((5, 3, 7, 1), start=1)]
+    if mode == "short":
+        real = os.pwritev
+        monkeypatch.setattr(os, "pwritev", lambda fd, bufs, off: real(fd, bufs[:2], off))  # stops after 8 bytes
+    elif mode == "none":
+        monkeypatch.delattr(os, "pwritev")
+    path = tmp_path / "rows.bin"
+    path.write_bytes(b"\0" * 20)
+    fd = os.open(path, os.O_WRONLY)
+    try:
+        workers._pwritev(fd, views, 2)
+    finally:
+        os.close(fd)
+    assert path.read_bytes() == b"\0\0" + b"".join(bytes(v) for v in views) + b"\0\0"

@@ -277,6 +277,31 @@ def _pwrite(fd: int, array: np.ndarray, offset: int) -> None:
         view, offset = view[n:], offset + n
 
 
+def _iov_max() -> int:
+    """Buffers per ``os.pwritev`` call: the system's limit (1024 on Linux and macOS), at most 1024; 16 if unknown."""
+    try:
+        n = os.sysconf("SC_IOV_MAX")
+    except (AttributeError, ValueError, OSError):
+        n = -1
+    return min(n, 1024) if n > 0 else 16
+
+
+_IOV_MAX = _iov_max()
+
+
+def _pwritev(fd: int, views: list, offset: int) -> None:
+    """Write ``views`` one after another at ``offset`` with no gather copy (``pwritev``; plain writes elsewhere)."""
+    if not hasattr(os, "pwritev"):
+        for v in views:
+            _pwrite(fd, np.frombuffer(v, np.uint8), offset)
+            offset += len(v)
+        return
+    total = sum(len(v) for v in views)
+    n = os.pwritev(fd, views, offset)
+    if n < total:  # a short write (rare; e.g. a signal): finish the rest plainly
+        _pwrite(fd, np.frombuffer(b"".join(views), np.uint8)[n:], offset + n)
+
+
 def _copy_frames(task: dict):
     """Stage 2 read: write the kept clips' frames and first frames (copies of the shard's frames); open the flow.
 
@@ -290,11 +315,21 @@ def _copy_frames(task: dict):
     rows = np.searchsorted(np.asarray(meta["steps"]), starts[:, None] + interval * np.arange(f))  # (n, F)
     clip_bytes, first_bytes = f * frames[0].nbytes, frames[0].nbytes
     fds = {n: os.open(folder / f"{n}.npy", os.O_WRONLY) for n in ("frames", "first_frame")}
+    views = [memoryview(frame).cast("B") for frame in frames]  # each frame's bytes, written where clips need it
+    per_call = max(1, _IOV_MAX // f)  # clips per pwritev call
     try:
-        for lo in range(0, len(rows), 64):  # a bounded block of clips at a time
-            block = frames[rows[lo : lo + 64]]  # (b, F, S, S, 3)
-            _pwrite(fds["frames"], block, task["data_offset"]["frames"] + (off + lo) * clip_bytes)
-            _pwrite(fds["first_frame"], block[:, 0], task["data_offset"]["first_frame"] + (off + lo) * first_bytes)
+        for lo in range(0, len(rows), per_call):
+            block = rows[lo : lo + per_call]
+            _pwritev(
+                fds["frames"],
+                [views[r] for r in block.ravel()],
+                task["data_offset"]["frames"] + (off + lo) * clip_bytes,
+            )
+            _pwritev(
+                fds["first_frame"],
+                [views[r] for r in block[:, 0]],
+                task["data_offset"]["first_frame"] + (off + lo) * first_bytes,
+            )
     finally:
         for fd in fds.values():
             os.close(fd)
