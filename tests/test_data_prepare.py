@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from cogrobot.core import DataError
+from cogrobot.data import prepare as prepare_mod
 from cogrobot.data.dataset import PreparedDataset, ResumableBatchSampler, make_loader
 from cogrobot.data.episodes import write_episode
 from cogrobot.data.flowviz import video_to_flow
@@ -93,6 +94,29 @@ def test_reuse_and_resume(prepared, tmp_path):
     assert other["clips"] == {"train": 0, "val": 0} and other["filtered_low_motion"] == {"train": 12, "val": 1}
     with pytest.raises(DataError, match="split 'train' has no clips"):
         make_loader(fresh, "train", 4)
+
+
+@pytest.mark.parametrize("algo", ["sha1", None])  # None: a manifest from before inputs_algo (sha256)
+def test_manifest_hashed_with_an_older_algorithm_is_still_reused(prepared, tmp_path, algo):
+    """Datasets prepared when input files were hashed with sha1 (or sha256) are still recognised, and changes too."""
+    from cogrobot.data.store import hash_files
+
+    eps, out, summary = prepared
+    old = tmp_path / "out"
+    shutil.copytree(out, old)
+    m = json.loads((old / "manifest.json").read_text())
+    assert m["inputs_algo"] == "xxh3_128" and all(len(h) == 32 for h in m["inputs"].values())
+    m["inputs"] = {n: hash_files([eps / f"{n}.hdf5"], algo or "sha256") for n in m["inputs"]}
+    m["inputs_hash"] = prepare_mod._digest(m["inputs"])
+    m.pop("inputs_algo") if algo is None else m.update(inputs_algo=algo)
+    (old / "manifest.json").write_text(json.dumps(m))
+    again = prepare_dataset(eps, old, CFG, progress=False)
+    assert again["reused"] and again["content_hash"] == summary["content_hash"]
+    changed = tmp_path / "eps"
+    shutil.copytree(eps, changed)
+    write_episode(changed / "ep0.hdf5", synthetic_episode(steps=45, size=48, velocity=(3.0, 0.0), seed=9))
+    assert not prepare_dataset(changed, old, CFG, progress=False)["reused"]
+    assert read_manifest(old)["inputs_algo"] == "xxh3_128"  # new work is hashed the current way
 
 
 def test_two_workers_same_result(prepared, tmp_path, monkeypatch):

@@ -247,6 +247,8 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
         inputs = dict(zip(names, _file_hashes(paths, cfg.workers, algo)))
         if manifest["params_hash"] == params_hash and manifest["inputs_hash"] == _digest(inputs):
             return {**manifest["summary"], "reused": True, "seconds": round(time.time() - t0, 3)}
+        if algo != INPUT_HASH:  # something to do: the new work is hashed (and its shards named) the current way
+            inputs, algo = {}, INPUT_HASH
 
     split_of = split_episodes(names, cfg.val_fraction, cfg.seed)
     shard_params = {k: params["data"][k] for k in ("size", "num_frames", "interval", "camera")}

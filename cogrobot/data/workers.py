@@ -34,11 +34,11 @@ from tqdm import tqdm
 from cogrobot.core.errors import DataError
 from cogrobot.data.clips import check_length, clip_indices, clip_starts, clip_steps, motion_of, resize_frames
 from cogrobot.data.episodes import read_frames
-from cogrobot.data.store import hash_files
+from cogrobot.data.store import hash_files, xxh3_128
 
-#: Digest of the big per-episode data (shard frames, flow-video rows): the fastest strong hash in
-#: hashlib on x86 with SHA extensions (~1.6 GB/s, against ~1.3 for sha256 and ~0.8 for blake2b).
-ROW_HASH = hashlib.sha1
+#: Digest of the big per-episode data (shard frames, flow-video rows): XXH3-128 (see
+#: :func:`~cogrobot.data.store.xxh3_128`), ~30 GB/s; sha1, the fastest in hashlib, did ~1.6.
+ROW_HASH = xxh3_128
 _WORKER: dict = {}
 
 
@@ -95,8 +95,9 @@ def shard_key(input_hash: str, key: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-#: How episode files are hashed (name and bytes) for shard names and the manifest's ``inputs``.
-INPUT_HASH = "sha1"
+#: How episode files are hashed (name and bytes) for shard names and the manifest's ``inputs``
+#: (``inputs_algo``; manifests written with sha1 or, without ``inputs_algo``, sha256 are compared so).
+INPUT_HASH = "xxh3_128"
 
 
 def input_hash(path: str | Path, algo: str = INPUT_HASH) -> str:
