@@ -119,7 +119,16 @@ STAGES = {
     ],
     "resize": ["resize"],
     "flow encode (video)": ["cartToPolar", "flowviz", "multiply", "take'", "numpy.ufunc' objects>", "minimum"],
-    "hash (inputs + rows)": ["sha256", "blake2", "sha1", "hexdigest", "update' of '_hashlib", "hash_files"],
+    "hash (inputs + rows)": [
+        "xxh3",
+        "xxhash",
+        "sha256",
+        "blake2",
+        "sha1",
+        "hexdigest",
+        "update' of '_hashlib",
+        "hash_files",
+    ],
     "motion / magnitude / int16": ["percentile", "partition", "motion_of", "flow_magnitude", "rint", "sqrt"],
     "write (npy, npz, mmap)": ["write'", "savez", "save'", "format.py", "memmap", "zipfile", "npyio", "truncate"],
 }
