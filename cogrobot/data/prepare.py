@@ -35,8 +35,6 @@ from cogrobot.data.workers import (
     check_estimator,
     flow_task,
     input_hash,
-    read_meta,
-    read_samples,
     shard_done,
     shard_key,
     write_task,
@@ -100,24 +98,25 @@ def _names(episodes) -> tuple[list[Path], list[str]]:
     return paths, names
 
 
-def _select(cfg: DataConfig, good: list[str], shard_of: dict, split_of: dict) -> tuple[dict, dict, float]:
-    """Low-motion filter and normaliser: (split -> kept parts, split -> filtered count, max_mag)."""
+def _select(cfg: DataConfig, good: list[str], results: dict, split_of: dict) -> tuple[dict, dict, float]:
+    """Low-motion filter and normaliser: (split -> kept parts, split -> filtered count, max_mag).
+
+    ``results``: stage 1's result per episode, with its shard's meta and the histogram of its kept
+    clips' magnitude samples (computed by the workers, see :func:`~cogrobot.data.workers._kept`).
+    """
     parts = {s: [] for s in store.SPLITS}
     counts, filtered = np.zeros(1 << 16, np.int64), {s: 0 for s in store.SPLITS}  # histogram of magnitude codes
     for n in good:
-        split = split_of[n]
-        meta = read_meta(shard_of[n])
+        split, meta, hist = split_of[n], results[n]["meta"], results[n]["counts"]
         motion = np.asarray(meta["motion"], np.float32)
         keep = motion >= cfg.min_motion
-        if split == "train" and keep.any():
-            b = np.bincount(read_samples(shard_of[n], meta)[keep].ravel())
-            counts[: b.size] += b
+        counts[: hist.size] += hist
         filtered[split] += int((~keep).sum())
         if keep.any():
             parts[split].append(
                 {
                     "name": n,
-                    "shard": shard_of[n],
+                    "shard": results[n]["shard"],
                     "meta": meta,
                     "keep": np.flatnonzero(keep),
                     "motion": motion[keep],
@@ -262,6 +261,8 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
                 "stride": stride,
                 "input": inputs.get(n),  # None: the worker hashes the file (no manifest to compare with)
                 "input_algo": algo,
+                "train": split_of[n] == "train",  # these two pick the samples of the normaliser (not in the key)
+                "min_motion": cfg.min_motion,
                 "work": str(out / "work"),
                 "key": {"v": SHARD_VERSION, "stride": stride, "flow": spec, **shard_params},
                 "data": shard_params,
@@ -288,7 +289,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
         good = [n for n in names if "shard" in results[n]]
         if not good:
             raise DataError(f"{episodes}: no usable episode ({len(bad)} bad; first: {bad[0]['error'] if bad else '-'})")
-        parts, filtered, max_mag = _select(cfg, good, {n: results[n]["shard"] for n in good}, split_of)
+        parts, filtered, max_mag = _select(cfg, good, results, split_of)
         write_tasks, counts = _allocate_splits(staging, cfg, parts, max_mag)
         written = workers.map(write_task, write_tasks, "write", progress)
     instructions = sorted({p["instruction"] for ps in parts.values() for p in ps})

@@ -24,6 +24,7 @@ import mmap as _mmap
 import os
 import shutil
 import threading
+from collections import deque
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
 from pathlib import Path
@@ -160,11 +161,14 @@ class Stage:
 
     ``load(task)`` reads (I/O and decompression), ``run(task, loaded)`` computes and writes,
     ``finish(task, result)`` completes the result (hashing); ``load`` and ``finish`` must not touch
-    the estimator, so that they can run in a thread beside ``run``.
+    the estimator, so that they can run in a thread beside ``run``. A ``pipelined`` stage's ``run``
+    also takes a one-thread executor (or None) to which it hands its writes (write-behind), clip by
+    clip and in order, so that they run beside the estimator.
     """
 
-    def __init__(self, load, run, finish):
+    def __init__(self, load, run, finish, pipelined: bool = False):
         self.load, self.run, self.finish = load, run, finish
+        self.pipelined = pipelined  # run(task, loaded, post) can hand per-clip work to a ``post`` executor
 
     def __call__(self, task: dict) -> dict:
         return self.finish(task, self.run(task, self.load(task)))
@@ -176,7 +180,8 @@ def _load_episode(task: dict):
     shard = Path(task["work"]) / shard_key(inp, task["key"])
     done = {"name": task["name"], "input": inp, "shard": str(shard)}
     if shard_done(shard):
-        return {**done, "reused": True}
+        meta = read_meta(shard)
+        return {**done, "reused": True, **_kept(task, meta, lambda: read_samples(shard, meta))}
     cfg = task["data"]
     f, interval = cfg["num_frames"], cfg["interval"]
 
@@ -194,9 +199,11 @@ def _load_episode(task: dict):
 
 #: Shards keep |flow| as uint16 in 1/MAG_SCALE px (up to 1023.98 px).
 MAG_SCALE = 64
+#: Clips whose rows may wait for a pipelined stage's ``post`` thread (bounds memory to a few clips).
+_IN_FLIGHT = 2
 
 
-def _compute_flow(task: dict, loaded) -> dict:
+def _compute_flow(task: dict, loaded, post=None) -> dict:
     """Stage 1 work -> {'name', 'input', 'shard', 'reused', 'clips'}.
 
     The shard is a folder: ``frames.npy`` (K, S, S, 3) uint8, the resized frames of the K steps some
@@ -223,21 +230,35 @@ def _compute_flow(task: dict, loaded) -> dict:
     motion, clip_max, samples = [], [], []
     shape = (len(starts), f - 1, s, s)
     clips = (np.searchsorted(steps, clip_indices(start, f, interval)) for start in starts)
+
+    def after(mag: np.ndarray, wheel: np.ndarray) -> None:  # one clip's statistics and shard rows, in clip order
+        reach = mag.reshape(f - 1, -1).max(0)  # the largest |f_{0->i}| each pixel reaches
+        motion.append(motion_of(reach=reach))
+        clip_max.append(float(reach.max()))
+        mag *= MAG_SCALE
+        if clip_max[-1] * MAG_SCALE > 65535:
+            np.minimum(mag, 65535, out=mag)
+        codes = np.rint(mag, out=mag).astype(np.uint16)
+        samples.append(codes.reshape(-1)[:: max(1, codes.size // 4096)].copy())  # every k-th pixel
+        fm.write(codes.data)
+        fw.write(wheel.data)
+
+    pending: deque = deque()  # at most _IN_FLIGHT clips wait for ``post`` (one thread: clip order kept)
     with open(tmp / "mag.npy", "wb") as fm, open(tmp / "wheel.npy", "wb") as fw:
         _npy_header(fm, shape, np.uint16)
         _npy_header(fw, shape, np.uint16)
-        for flow in _estimator().clips_from_first(frames, clips):
-            mag, wheel = flow_polar(flow)  # (F - 1, S, S) each
-            reach = mag.reshape(f - 1, -1).max(0)  # the largest |f_{0->i}| each pixel reaches
-            motion.append(motion_of(reach=reach))
-            clip_max.append(float(reach.max()))
-            mag *= MAG_SCALE
-            if clip_max[-1] * MAG_SCALE > 65535:
-                np.minimum(mag, 65535, out=mag)
-            codes = np.rint(mag, out=mag).astype(np.uint16)
-            samples.append(codes.reshape(-1)[:: max(1, codes.size // 4096)].copy())  # every k-th pixel
-            fm.write(codes.data)
-            fw.write(wheel.data)
+        try:
+            for flow in _estimator().clips_from_first(frames, clips):
+                mag, wheel = flow_polar(flow)  # (F - 1, S, S) each
+                if post is None:
+                    after(mag, wheel)
+                    continue
+                pending.append(post.submit(after, mag, wheel))
+                if len(pending) > _IN_FLIGHT:
+                    pending.popleft().result()
+        finally:
+            while pending:  # finish (or, after an error, wait for) what was handed over before the files close
+                pending.popleft().result()
     samples = np.stack(samples)
     _write_npy(tmp / "samples.npy", samples)
     meta = {
@@ -257,7 +278,16 @@ def _compute_flow(task: dict, loaded) -> dict:
         os.replace(tmp, shard)
     except OSError:  # another run finished the same shard first: keep theirs
         shutil.rmtree(tmp, ignore_errors=True)
-    return {**done, "reused": False, "clips": len(starts)}
+    return {**done, "reused": False, "clips": len(starts), **_kept(task, meta, lambda: samples)}
+
+
+def _kept(task: dict, meta: dict, samples) -> dict:
+    """What the main process needs of a shard between the stages: its meta and, for a train episode,
+    the histogram of the magnitude samples of its clips that pass the low-motion filter (the
+    dataset normaliser is a percentile of their sum). ``samples()`` gives the (N, k) uint16 samples."""
+    keep = np.asarray(meta["motion"], np.float32) >= task["min_motion"]
+    counts = np.bincount(samples()[keep].ravel()) if task["train"] and keep.any() else np.zeros(0, np.int64)
+    return {"meta": meta, "counts": counts}
 
 
 def _as_is(task: dict, result: dict) -> dict:
@@ -265,7 +295,7 @@ def _as_is(task: dict, result: dict) -> dict:
 
 
 #: Stage 1 for one episode -> {'name', 'input', 'shard', ...} or {'name', 'input', 'error'}.
-flow_task = Stage(_load_episode, _compute_flow, _as_is)
+flow_task = Stage(_load_episode, _compute_flow, _as_is, pipelined=True)
 
 #: The split arrays stage 2 fills row by row (the rest are small, written by the main process).
 ROW_ARRAYS = ("frames", "flow_video", "first_frame")
@@ -401,14 +431,14 @@ def _ahead(stage: Stage, tasks: list):
     """``map(stage, tasks)`` in this thread, with ``load`` of the next task and ``finish`` of the last in a helper."""
     if not tasks:
         return
-    with ThreadPoolExecutor(1) as helper:
+    with ThreadPoolExecutor(1) as helper, ThreadPoolExecutor(1) as post:
         loaded = helper.submit(stage.load, tasks[0])
         finished = None
         for i, task in enumerate(tasks):
             current = loaded.result()
             if i + 1 < len(tasks):
                 loaded = helper.submit(stage.load, tasks[i + 1])
-            result = stage.run(task, current)
+            result = stage.run(task, current, post) if stage.pipelined else stage.run(task, current)
             if finished is not None:
                 yield finished.result()
             finished = helper.submit(stage.finish, task, result)
