@@ -169,7 +169,7 @@ def stage_times(folder: Path, cfg, flow: dict, n_clips: int, workers: int, repla
     for name, t in spent.items():
         print(f"  {name:<32}{1e3 * t / n_clips:>7.2f}")
     rest = total - sum(spent.values()) / n_clips
-    print(f"  {'rest of prepare (main thread)':<32}{1e3 * rest:>7.2f}")
+    print(f"  {'rest (main; 1w: + write-behind)':<32}{1e3 * rest:>7.2f}")
     print(f"  {'total o':<32}{1e3 * total:>7.2f}")
     main = rest + (spent.get("stage 1 run", 0) + spent.get("stage 2 run", 0)) / n_clips
     return total, main
