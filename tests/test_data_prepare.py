@@ -316,3 +316,24 @@ def test_pwritev_writes_the_views_in_order(tmp_path, monkeypatch, mode):
     finally:
         os.close(fd)
     assert path.read_bytes() == b"\0\0" + b"".join(bytes(v) for v in views) + b"\0\0"
+
+
+def test_error_in_the_one_worker_helper_is_raised_and_leaves_no_shard(tmp_path, monkeypatch):
+    """With one worker a helper thread writes each clip's shard rows; its failure fails the episode, cleanly."""
+    from cogrobot.data import workers
+
+    eps = _episodes(tmp_path / "eps", n=1)
+    calls = []
+
+    def broken(**kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError("disk full (simulated)")
+        return 1.0
+
+    monkeypatch.setattr(workers, "motion_of", broken)
+    with pytest.raises(OSError, match="disk full"):
+        prepare_dataset(eps, tmp_path / "out", {**CFG, "val_fraction": 0.0}, progress=False)
+    assert not [p for p in (tmp_path / "out" / "work").iterdir() if not p.name.startswith(".")]  # no finished shard
+    monkeypatch.undo()
+    assert prepare_dataset(eps, tmp_path / "out", {**CFG, "val_fraction": 0.0}, progress=False)["clips"]["train"] == 4

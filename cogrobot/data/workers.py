@@ -25,7 +25,7 @@ import os
 import shutil
 import threading
 from collections import deque
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed, wait
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -162,8 +162,8 @@ class Stage:
     ``load(task)`` reads (I/O and decompression), ``run(task, loaded)`` computes and writes,
     ``finish(task, result)`` completes the result (hashing); ``load`` and ``finish`` must not touch
     the estimator, so that they can run in a thread beside ``run``. A ``pipelined`` stage's ``run``
-    also takes a one-thread executor (or None) to which it hands its writes (write-behind), clip by
-    clip and in order, so that they run beside the estimator.
+    also takes a one-thread executor (or None) to which it hands each clip's bookkeeping (statistics
+    and shard writes), in clip order, so that it runs beside the estimator.
     """
 
     def __init__(self, load, run, finish, pipelined: bool = False):
@@ -256,9 +256,11 @@ def _compute_flow(task: dict, loaded, post=None) -> dict:
                 pending.append(post.submit(after, mag, wheel))
                 if len(pending) > _IN_FLIGHT:
                     pending.popleft().result()
-        finally:
-            while pending:  # finish (or, after an error, wait for) what was handed over before the files close
+            while pending:
                 pending.popleft().result()
+        except BaseException:
+            wait(pending)  # nothing may still write to the files once they close; the first error is the one raised
+            raise
     samples = np.stack(samples)
     _write_npy(tmp / "samples.npy", samples)
     meta = {
