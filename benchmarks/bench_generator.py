@@ -69,7 +69,7 @@ def matmul_peak(args) -> dict:
 
 
 def _generator_config(args) -> dict:
-    return {"size": args.size, "frames": 17, "height": 64, "width": 64}
+    return {"size": args.size, "frames": 17, "height": 64, "width": 64, "first_frame_pixels": args.first_frame_pixels}
 
 
 def _train_step_fn(model_step, params, device):
@@ -265,13 +265,19 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if _cuda() else "cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     ap.add_argument("--out", default="", help="also write the results as JSON here")
+    ap.add_argument(
+        "--first-frame-pixels",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="dit-small's first_frame_pixels, on in the shipped configs (--no-first-frame-pixels: as before session 4)",
+    )
     args = ap.parse_args()
     args.batch = args.batch or (2 if args.quick else 8)
     args.reps = 1 if args.quick else 5
     args.matmul_size = 512 if args.quick else 2048
     args.text_dim, args.text_tokens, args.plan_steps = 384, 32, 10
 
-    res = {"device": args.device, "size": args.size, "quick": args.quick}
+    res = {"device": args.device, "size": args.size, "quick": args.quick, "first_frame_pixels": args.first_frame_pixels}
     for name in ("peak", "ours", "cogvideox", "full", "plan"):
         res[name] = run_isolated(name, args)
         print(
