@@ -101,15 +101,15 @@ def _names(episodes) -> tuple[list[Path], list[str]]:
 def _select(cfg: DataConfig, good: list[str], results: dict, split_of: dict) -> tuple[dict, dict, float]:
     """Low-motion filter and normaliser: (split -> kept parts, split -> filtered count, max_mag).
 
-    ``results``: stage 1's result per episode, with its shard's meta and the histogram of its kept
-    clips' magnitude samples (computed by the workers, see :func:`~cogrobot.data.workers._kept`).
+    ``results``: stage 1's result per episode, with its shard's meta, the clips that pass the filter
+    and the histogram of their magnitude samples (computed by the workers, see
+    :func:`~cogrobot.data.workers._kept`).
     """
     parts = {s: [] for s in store.SPLITS}
     counts, filtered = np.zeros(1 << 16, np.int64), {s: 0 for s in store.SPLITS}  # histogram of magnitude codes
     for n in good:
-        split, meta, hist = split_of[n], results[n]["meta"], results[n]["counts"]
+        split, meta, keep, hist = split_of[n], results[n]["meta"], results[n]["keep"], results[n]["counts"]
         motion = np.asarray(meta["motion"], np.float32)
-        keep = motion >= cfg.min_motion
         counts[: hist.size] += hist
         filtered[split] += int((~keep).sum())
         if keep.any():

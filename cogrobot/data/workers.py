@@ -284,12 +284,13 @@ def _compute_flow(task: dict, loaded, post=None) -> dict:
 
 
 def _kept(task: dict, meta: dict, samples) -> dict:
-    """What the main process needs of a shard between the stages: its meta and, for a train episode,
-    the histogram of the magnitude samples of its clips that pass the low-motion filter (the
-    dataset normaliser is a percentile of their sum). ``samples()`` gives the (N, k) uint16 samples."""
+    """What the main process needs of a shard between the stages: its meta, which clips pass the
+    low-motion filter (``keep``, the one place the filter is applied) and, for a train episode, the
+    histogram of those clips' magnitude samples (the dataset normaliser is a percentile of their
+    sum). ``samples()`` gives the (N, k) uint16 samples."""
     keep = np.asarray(meta["motion"], np.float32) >= task["min_motion"]
     counts = np.bincount(samples()[keep].ravel()) if task["train"] and keep.any() else np.zeros(0, np.int64)
-    return {"meta": meta, "counts": counts}
+    return {"meta": meta, "keep": keep, "counts": counts}
 
 
 def _as_is(task: dict, result: dict) -> dict:
@@ -430,7 +431,10 @@ def allocate(path: Path, shape: tuple) -> int:
 
 
 def _ahead(stage: Stage, tasks: list):
-    """``map(stage, tasks)`` in this thread, with ``load`` of the next task and ``finish`` of the last in a helper."""
+    """``map(stage, tasks)`` in this thread, with ``load`` of the next task and ``finish`` of the last in a helper.
+
+    A pipelined stage also gets a second helper for its per-clip bookkeeping (its threads start on first use).
+    """
     if not tasks:
         return
     with ThreadPoolExecutor(1) as helper, ThreadPoolExecutor(1) as post:
