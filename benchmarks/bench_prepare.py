@@ -99,7 +99,7 @@ def main() -> None:
         "--rounds", type=int, default=None, help="bare / 1w / 2w rounds per estimator (dis 3, raft-small 1)"
     )
     args = ap.parse_args()
-    from cogrobot.data.config import DataConfig
+    from cogrobot.config.data import DataConfig
 
     n_eps = args.episodes or (4 if args.quick else 16)
     size = args.size or (32 if args.quick else 64)

@@ -222,7 +222,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="runs per measurement (the lowest CPU time counts)")
     ap.add_argument("--profile", action="store_true", help="also print a per-stage profile")
     args = ap.parse_args()
-    from cogrobot.data.config import DataConfig
+    from cogrobot.config.data import DataConfig
 
     cfg = DataConfig(size=args.size, val_fraction=0.0, min_motion=0.0)
     flow = {"type": "dis"}

@@ -10,37 +10,10 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from cogrobot.core.errors import ConfigError, DataError
-
-
-class EpisodesConfig(BaseModel):
-    """Where the run's episodes come from."""
-
-    model_config = ConfigDict(extra="forbid")
-    source: Literal["simulate", "import", "folder"] = Field(
-        "simulate",
-        description="simulate: demonstrations by the simulator's scripted expert; import: convert `path` "
-        "(format `format`); folder: use the episode files in `path` as they are.",
-    )
-    count: int = Field(12, ge=1, description="Successful demonstrations to make (source: simulate).")
-    first_seed: int = Field(0, ge=0, description="Seed of the first demonstration; later ones count up.")
-    path: str | None = Field(None, description="Source file or folder (source: import or folder).")
-    format: str = Field("aloha-hdf5", description="Import format (source: import), see `cogrobot data import`.")
-    camera: str | None = Field(None, description="Camera to import; None = the file's first camera.")
-
-
-class SamplingConfig(BaseModel):
-    """How the trained generators are sampled on the validation split."""
-
-    model_config = ConfigDict(extra="forbid")
-    clips: int = Field(8, ge=1, description="Validation clips to generate and score (evenly spaced over the split).")
-    steps: int = Field(10, ge=1, description="DDIM steps per generated video.")
-    report_samples: int = Field(4, ge=0, description="Validation clips shown as animations in report.html.")
 
 
 def conditioner_uses_flow(config, registry) -> bool:

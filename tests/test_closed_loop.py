@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from cogrobot.control.closed_loop import EvalConfig, evaluate, wilson_interval
+from cogrobot.config import ClosedLoopConfig
+from cogrobot.control.closed_loop import evaluate, wilson_interval
 from cogrobot.control.planner import OraclePlanner, Plan, Planner
 from cogrobot.core import Expert, Observation
 
@@ -75,11 +76,11 @@ def test_wilson_interval_known_values():
 
 
 def test_protocol_matched_seeds_and_report(tmp_path):
-    sim, cfg = LineSim(), EvalConfig(seeds=3, runs=2, max_steps=20, animations=1, first_env_seed=0)
+    sim, cfg = LineSim(), ClosedLoopConfig(seeds=3, runs=2, max_steps=20, animations=1, first_env_seed=0)
     summary = evaluate(sim, StepController, OraclePlanner(frames=5, frame_interval=2), cfg, tmp_path, progress=False)
     envs = [e["env_seed"] for e in summary["episodes_detail"]]
     assert envs == [0, 1, 1000, 1001, 2000, 2001]
-    assert EvalConfig().first_env_seed >= 100_000  # by default never a demonstration's seed (they count from 0)
+    assert ClosedLoopConfig().first_env_seed >= 100_000  # by default never a demonstration's seed (they count from 0)
     assert summary["episodes"] == 6 and summary["success_rate"] == 1.0 and summary["per_seed"] == [1.0, 1.0, 1.0]
     assert summary["std"] == 0.0 and summary["wilson_95"][1] == 1.0
     on_disk = json.loads((tmp_path / "eval.json").read_text())
@@ -92,7 +93,7 @@ def test_protocol_matched_seeds_and_report(tmp_path):
 
 @pytest.mark.parametrize(("fail", "reason", "count"), [("nan", "FloatingPointError", 2), ("raise", "RuntimeError", 2)])
 def test_failures_end_the_episode_and_are_counted(fail, reason, count, tmp_path):
-    cfg = EvalConfig(seeds=2, runs=3, max_steps=20, animations=0)
+    cfg = ClosedLoopConfig(seeds=2, runs=3, max_steps=20, animations=0)
     summary = evaluate(LineSim(), lambda: StepController(fail), OraclePlanner(5, 2), cfg, None, progress=False)
     assert summary["episodes"] == 6, "the evaluation must go on after a failed episode"
     assert summary["failures"] == {reason: count}
@@ -108,7 +109,9 @@ def test_planner_failure_is_an_episode_failure():
         def plan(self, frame, instruction, step) -> Plan:
             raise ValueError("generator produced NaN")
 
-    summary = evaluate(LineSim(), StepController, Broken(), EvalConfig(seeds=1, runs=2, animations=0), progress=False)
+    summary = evaluate(
+        LineSim(), StepController, Broken(), ClosedLoopConfig(seeds=1, runs=2, animations=0), progress=False
+    )
     assert summary["successes"] == 0 and summary["failures"] == {"ValueError": 2}
 
 

@@ -5,6 +5,7 @@ import yaml
 
 from cogrobot.config import RunConfig, load_config, resolve
 from cogrobot.core.errors import ConfigError, PluginError
+from cogrobot.registry import get_registry
 
 
 def write(tmp_path, text):
@@ -28,9 +29,9 @@ def test_type_flag_replaces_type_and_drops_foreign_params(tmp_path):
 
 
 def test_resolve_fills_plugin_defaults():
-    cfg = resolve(load_config(None, {"conditioner": "cross-attention"}))
+    cfg = resolve(load_config(None, {"conditioner": "cross-attention"}), get_registry())
     assert cfg.conditioner.params == {"patch_size": 2}
-    assert resolve(cfg) == cfg
+    assert resolve(cfg, get_registry()) == cfg
 
 
 def test_digest_changes_with_any_field():
@@ -60,13 +61,13 @@ def test_digest_changes_with_any_field():
 )
 def test_bad_overrides_are_one_line_errors(sets, types, pattern):
     with pytest.raises(ConfigError, match=pattern) as err:
-        resolve(load_config(None, types, sets))
+        resolve(load_config(None, types, sets), get_registry())
     assert "\n" not in str(err.value)
 
 
 def test_unknown_plugin_lists_valid_names():
     with pytest.raises(PluginError, match=r"unknown conditioner 'nope'; valid conditioners: concat, cross-attention"):
-        resolve(load_config(None, {"conditioner": "nope"}))
+        resolve(load_config(None, {"conditioner": "nope"}), get_registry())
 
 
 def test_file_errors_name_the_file(tmp_path):

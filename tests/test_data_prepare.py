@@ -219,8 +219,8 @@ def test_percentile_of_counts_is_np_percentile_of_the_values_it_counts():
 
 
 def test_presets_and_clip_geometry():
+    from cogrobot.config.data import DataConfig
     from cogrobot.data.clips import clip_starts, split_episodes
-    from cogrobot.data.config import DataConfig
 
     assert (DataConfig(preset="robotwin").stride, DataConfig(preset="robotwin").interval) == (1, 4)
     assert (DataConfig(preset="rdt").stride, DataConfig(preset="rdt").interval) == (4, 2)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from cogrobot.config.evaluation import EvalConfig
 from cogrobot.eval import metrics as M
-from cogrobot.eval.config import EvalConfig
 from cogrobot.eval.evaluate import VideoEvaluator, evaluate, markdown_table, write_metrics
 from cogrobot.eval.stats import summarize
 

@@ -12,8 +12,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
+from cogrobot.config.evaluation import EvalConfig
 from cogrobot.core.errors import ConfigError
-from cogrobot.eval.config import EvalConfig
 from cogrobot.eval.convert import convert
 from cogrobot.eval.evaluate import VideoEvaluator
 from cogrobot.eval.fvd import fvd_from_features, i3d_features, load_i3d

@@ -19,7 +19,7 @@ import torch
 from safetensors.torch import load_file
 from torch import nn
 
-from cogrobot.train.config import TrainConfig
+from cogrobot.config.train import TrainConfig
 from cogrobot.train.data import IndexedLoaderFactory, ShardedBatchSampler
 from cogrobot.train.loop import Trainer, TrainTask
 from cogrobot.train.state import flatten, list_checkpoints, read_checkpoint, unflatten

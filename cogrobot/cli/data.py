@@ -143,7 +143,7 @@ def prepare_cmd(episodes, out, preset, size, workers, camera, strict, config):
         k: v for k, v in (("preset", preset), ("size", size), ("workers", workers), ("camera", camera)) if v is not None
     }
     if preset:  # the flag sets the preset's stride and interval even where the run config pins them
-        from cogrobot.data.config import PRESETS
+        from cogrobot.config.data import PRESETS
 
         updates["stride"], updates["interval"] = PRESETS[preset]
     if strict:

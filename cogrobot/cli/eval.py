@@ -73,20 +73,14 @@ def eval_cmd(
     out,
 ):
     """Reset the simulator per seed (seeds x runs), run the policy closed loop, report success rates."""
-    import yaml
-
-    from cogrobot.control.closed_loop import EvalConfig, evaluate
+    from cogrobot.config import ClosedLoopConfig, apply_sets
+    from cogrobot.control.closed_loop import evaluate
     from cogrobot.control.loading import load_planner, load_policy
     from cogrobot.core.errors import ConfigError
     from cogrobot.policy.control import RecedingHorizon
     from cogrobot.registry import get_registry
 
-    params = {}
-    for item in sets:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--set '{item}': expected KEY=VALUE")
-        params[key.strip()] = yaml.safe_load(value)
+    params = apply_sets({}, sets)
     if task is not None:
         params["task"] = task
     policy = load_policy(policy_path)
@@ -96,7 +90,7 @@ def eval_cmd(
     if not policy.uses_goal:
         plan = None
     sim = get_registry().build("simulator", sim_name, params)
-    cfg = EvalConfig(
+    cfg = ClosedLoopConfig(
         seeds=seeds,
         runs=runs,
         max_steps=max_steps,

@@ -20,8 +20,9 @@ def config():
 def show(config):
     """Print the resolved config (FILE or the embedded default, with flags applied) as YAML."""
     from cogrobot.config import resolve
+    from cogrobot.registry import get_registry
 
-    click.echo(resolve(config).to_yaml(), nl=False)
+    click.echo(resolve(config, get_registry()).to_yaml(), nl=False)
 
 
 @click.command()

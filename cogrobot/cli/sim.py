@@ -15,17 +15,11 @@ import click
 
 def _build(sim_name: str, task: str | None, image_size: int | None, sets: tuple[str, ...], **extra):
     """Build a simulator plugin with ``task``/``image_size`` and ``--set KEY=VALUE`` fields."""
-    import yaml
-
+    from cogrobot.config import apply_sets
     from cogrobot.core.errors import ConfigError
     from cogrobot.registry import get_registry
 
-    params = dict(extra)
-    for item in sets:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set '{item}' must look like KEY=VALUE")
-        params[key] = yaml.safe_load(value)
+    params = apply_sets(dict(extra), sets)
     reg = get_registry()
     cls = reg.get("simulator", sim_name)
     if task is not None:

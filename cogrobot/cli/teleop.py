@@ -7,20 +7,6 @@ from pathlib import Path
 import click
 
 
-def _parse_sets(sets: tuple[str, ...], what: str) -> dict:
-    import yaml
-
-    from cogrobot.core.errors import ConfigError
-
-    out = {}
-    for item in sets:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"{what} '{item}' must look like KEY=VALUE")
-        out[key] = yaml.safe_load(value)
-    return out
-
-
 @click.group()
 def teleop():
     """Teleoperation: retarget recorded hand tracking to joint commands (see docs/teleop.md)."""
@@ -65,6 +51,7 @@ def replay_cmd(
     """
     from tqdm import tqdm
 
+    from cogrobot.config import apply_sets
     from cogrobot.core.errors import ConfigError
     from cogrobot.data.episodes import write_episode
     from cogrobot.registry import get_registry
@@ -73,14 +60,14 @@ def replay_cmd(
     from cogrobot.teleop.replay import select_samples
 
     rec = read_recording(recording)
-    cfg = load_teleop_config(config_path, _parse_sets(sets, "--set"))
+    cfg = load_teleop_config(config_path, apply_sets({}, sets, "--set"))
     target = Path(out_dir) / (Path(recording).name.split(".")[0] + ".hdf5")
     if target.exists() and not force:
         raise ConfigError(f"{target} exists; pass --force to overwrite it")
     reg = get_registry()
     sim = None
     if sim_name:
-        params = _parse_sets(sim_sets, "--sim-set")
+        params = apply_sets({}, sim_sets, "--sim-set")
         if task:
             params["task"] = task
         sim = reg.build("simulator", sim_name, params)

@@ -12,7 +12,7 @@ import json
 import click
 
 from cogrobot.cli.common import config_options
-from cogrobot.train.config import TASKS
+from cogrobot.config.train import TASKS
 
 
 @click.group()

@@ -16,33 +16,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
+from cogrobot.config.evaluation import ClosedLoopConfig
 from cogrobot.control.planner import Planner
 from cogrobot.core import GoalPolicy, Simulator
 from cogrobot.io import write_json
 
 STAGES = ("flow", "video", "policy", "simulator")
-
-
-class EvalConfig(BaseModel):
-    """The closed-loop protocol."""
-
-    model_config = ConfigDict(extra="forbid")
-    seeds: int = Field(10, ge=1, description="Number of seeds; each seed is a group of runs.")
-    runs: int = Field(10, ge=1, description="Runs (episodes) per seed.")
-    max_steps: int = Field(200, ge=1, description="Control steps before an episode counts as failed.")
-    replan_every: int = Field(8, ge=1, description="Control steps between two video plans (when a chunk is due).")
-    goal_frame: int = Field(-1, description="Index of the predicted frame used as the policy's goal (-1 = last).")
-    animations: int = Field(2, ge=0, description="How many rollouts to save as animations (plan beside executed).")
-    first_env_seed: int = Field(
-        100_000,
-        ge=0,
-        description=(
-            "Simulator seed of seed 0, run 0; seed s, run r resets with first_env_seed + 1000 s + r. The default "
-            "keeps evaluation apart from the seeds demonstrations are made with (cogrobot sim demos counts from 0)."
-        ),
-    )
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -69,7 +49,13 @@ class Rollout:
 
 
 def rollout(
-    sim: Simulator, controller, planner: Planner | None, cfg: EvalConfig, seed: int, run: int, record: bool = False
+    sim: Simulator,
+    controller,
+    planner: Planner | None,
+    cfg: ClosedLoopConfig,
+    seed: int,
+    run: int,
+    record: bool = False,
 ) -> Rollout:
     """One episode. ``controller`` is a :class:`cogrobot.policy.control.RecedingHorizon`."""
     env_seed = cfg.first_env_seed + 1000 * seed + run
@@ -111,7 +97,7 @@ def rollout(
     return out
 
 
-def summarize_rollouts(rollouts: list[Rollout], cfg: EvalConfig) -> dict:
+def summarize_rollouts(rollouts: list[Rollout], cfg: ClosedLoopConfig) -> dict:
     """Success per seed, mean +- std across seeds, Wilson interval, failure reasons, time per step."""
     per_seed = [float(np.mean([r.success for r in rollouts if r.seed == s])) for s in range(cfg.seeds)]
     wins, n = sum(r.success for r in rollouts), len(rollouts)
@@ -162,7 +148,7 @@ def evaluate(
     sim: Simulator,
     make_controller: Callable[[], object],
     planner: Planner | None,
-    cfg: EvalConfig,
+    cfg: ClosedLoopConfig,
     out_dir: str | Path | None = None,
     progress: bool = True,
 ) -> dict:
@@ -228,7 +214,7 @@ def write_outputs(out_dir: Path, recorded: list[Rollout], summary: dict) -> None
     return summary
 
 
-__all__ = ["EvalConfig", "Rollout", "evaluate", "rollout", "summarize_rollouts", "wilson_interval", "GoalPolicy"]
+__all__ = ["ClosedLoopConfig", "Rollout", "evaluate", "rollout", "summarize_rollouts", "wilson_interval", "GoalPolicy"]
 
 
 def success_table(summaries: list[dict], labels: list[str] | None = None) -> str:

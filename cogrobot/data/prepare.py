@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from cogrobot.config.data import DataConfig
 from cogrobot.core.errors import DataError
 from cogrobot.data import store
 from cogrobot.data.clips import percentile_of_counts, split_episodes
-from cogrobot.data.config import DataConfig
 from cogrobot.data.episodes import list_episodes
 from cogrobot.data.workers import (
     INPUT_HASH,

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from cogrobot.config.evaluation import EvalConfig
 from cogrobot.eval import metrics as M
-from cogrobot.eval.config import EvalConfig
 from cogrobot.eval.perceptual import MIN_SIZE
 from cogrobot.eval.stats import CI_METHOD, summarize
 from cogrobot.eval.weights import Unavailable

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import os
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -114,18 +113,8 @@ def parse_teleop_config(params: dict | None, source: str = "teleop config") -> T
 
 def load_teleop_config(path: str | os.PathLike | None, sets: dict | None = None) -> TeleopConfig:
     """Read a YAML teleop config (``None``: the defaults) and apply top-level overrides ``sets``."""
-    import yaml
+    from cogrobot.config.files import read_yaml
 
-    data: dict = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"teleop config {p} does not exist")
-        try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"teleop config {p}: not valid YAML ({str(exc).splitlines()[0]})") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"teleop config {p}: must be a mapping of fields")
+    data = read_yaml(path, "teleop config") if path is not None else {}
     data.update(sets or {})
     return parse_teleop_config(data, f"teleop config {path}" if path else "teleop config")

@@ -1,12 +1,7 @@
 """Training machinery shared by every model: the generic Trainer and the four generator training tasks.
 
-- :mod:`cogrobot.train.config`: the ``train:`` run-config section (import-light).
 - :mod:`cogrobot.train.loop`: :class:`Trainer` and the :class:`TrainTask` protocol it trains.
 - :mod:`cogrobot.train.data`: deterministic, resumable, rank-sharded batches.
 - :mod:`cogrobot.train.state`: safetensors + JSON checkpoints.
 - :mod:`cogrobot.train.tasks`: ``autoencoder``, ``text-to-flow``, ``flow-to-video`` and ``sft``.
 """
-
-from cogrobot.train.config import TASKS, TrainConfig
-
-__all__ = ["TASKS", "TrainConfig"]

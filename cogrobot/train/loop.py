@@ -37,10 +37,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from cogrobot.config.train import TrainConfig
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.io import write_json
 from cogrobot.train import state as ckpt
-from cogrobot.train.config import TrainConfig
 
 
 class LoaderFactory(Protocol):

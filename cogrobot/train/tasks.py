@@ -29,10 +29,10 @@ import torch
 from torch.utils.data import Dataset
 
 from cogrobot.config import RunConfig, resolve
+from cogrobot.config.train import TASKS
 from cogrobot.core import VideoBatch
 from cogrobot.core.errors import ConfigError
 from cogrobot.io import write_json, write_text
-from cogrobot.train.config import TASKS
 from cogrobot.train.data import IndexedLoaderFactory
 from cogrobot.train.loop import Trainer, TrainTask
 

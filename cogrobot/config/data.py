@@ -1,4 +1,5 @@
-"""The ``data:`` section of a run config: clip sampling, flow videos and prepare settings (pydantic only).
+"""The ``episodes:`` and ``data:`` sections of a run config: where episodes come from, and how they
+become clips and flow videos (pydantic only).
 
 Presets carry the CogRobot paper's Table 4 values (sample stride between clip starts, down-sample
 interval between frames, validation stride 16). A preset fills the fields the user did not set.
@@ -63,3 +64,19 @@ class DataConfig(BaseModel):
     def span(self) -> int:
         """Episode steps one clip covers: (num_frames - 1) * interval + 1."""
         return (self.num_frames - 1) * self.interval + 1
+
+
+class EpisodesConfig(BaseModel):
+    """Where the run's episodes come from."""
+
+    model_config = ConfigDict(extra="forbid")
+    source: Literal["simulate", "import", "folder"] = Field(
+        "simulate",
+        description="simulate: demonstrations by the simulator's scripted expert; import: convert `path` "
+        "(format `format`); folder: use the episode files in `path` as they are.",
+    )
+    count: int = Field(12, ge=1, description="Successful demonstrations to make (source: simulate).")
+    first_seed: int = Field(0, ge=0, description="Seed of the first demonstration; later ones count up.")
+    path: str | None = Field(None, description="Source file or folder (source: import or folder).")
+    format: str = Field("aloha-hdf5", description="Import format (source: import), see `cogrobot data import`.")
+    camera: str | None = Field(None, description="Camera to import; None = the file's first camera.")

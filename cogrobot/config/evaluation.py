@@ -1,6 +1,5 @@
-"""The ``eval:`` section of a run config: where the metric weights live and what is scored.
-
-Import-light (pydantic only) so ``cogrobot.config`` can import it at every CLI call.
+"""Evaluation settings (pydantic only): the run config's ``eval:`` (video metrics) and ``sampling:``
+sections, and the closed-loop protocol of ``cogrobot eval``.
 """
 
 from __future__ import annotations
@@ -40,3 +39,32 @@ class EvalConfig(BaseModel):
     )
     batch_size: int = Field(8, ge=1, description="Clips per forward pass of the LPIPS/I3D networks.")
     device: str = Field("cpu", description="Torch device for the LPIPS/I3D networks, e.g. 'cpu' or 'cuda'.")
+
+
+class SamplingConfig(BaseModel):
+    """How the trained generators are sampled on the validation split."""
+
+    model_config = ConfigDict(extra="forbid")
+    clips: int = Field(8, ge=1, description="Validation clips to generate and score (evenly spaced over the split).")
+    steps: int = Field(10, ge=1, description="DDIM steps per generated video.")
+    report_samples: int = Field(4, ge=0, description="Validation clips shown as animations in report.html.")
+
+
+class ClosedLoopConfig(BaseModel):
+    """The closed-loop protocol."""
+
+    model_config = ConfigDict(extra="forbid")
+    seeds: int = Field(10, ge=1, description="Number of seeds; each seed is a group of runs.")
+    runs: int = Field(10, ge=1, description="Runs (episodes) per seed.")
+    max_steps: int = Field(200, ge=1, description="Control steps before an episode counts as failed.")
+    replan_every: int = Field(8, ge=1, description="Control steps between two video plans (when a chunk is due).")
+    goal_frame: int = Field(-1, description="Index of the predicted frame used as the policy's goal (-1 = last).")
+    animations: int = Field(2, ge=0, description="How many rollouts to save as animations (plan beside executed).")
+    first_env_seed: int = Field(
+        100_000,
+        ge=0,
+        description=(
+            "Simulator seed of seed 0, run 0; seed s, run r resets with first_env_seed + 1000 s + r. The default "
+            "keeps evaluation apart from the seeds demonstrations are made with (cogrobot sim demos counts from 0)."
+        ),
+    )

@@ -1,4 +1,4 @@
-"""The run config: one pydantic ``RunConfig`` with a component spec per slot.
+"""The run config: one pydantic ``RunConfig`` with a component spec per slot and one section per stage.
 
 In YAML a slot is ``generator: {type: dit-small, depth: 4}``: ``type`` names the plugin, every
 other key is a field of that plugin's ``Config``. The CLI only fills fields: ``--generator X``
@@ -8,7 +8,6 @@ its value parsed as YAML (``--set train.lr=1e-4``, ``--set generator.depth=4``).
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 from pathlib import Path
@@ -17,17 +16,17 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
 
+from cogrobot.config.data import DataConfig, EpisodesConfig
+from cogrobot.config.evaluation import EvalConfig, SamplingConfig
+from cogrobot.config.files import apply_sets, parse_set, read_yaml
+from cogrobot.config.train import TrainConfig
 from cogrobot.core import INTERFACES
-from cogrobot.core.errors import ConfigError, PluginError, choices
-from cogrobot.data.config import DataConfig
-from cogrobot.eval.config import EvalConfig
-from cogrobot.experiment import EpisodesConfig, SamplingConfig
-from cogrobot.train.config import TrainConfig
+from cogrobot.core.errors import ConfigError, choices
 
 #: Component slots of a run, each holding a plugin of the kind with the same name.
 SLOTS = tuple(INTERFACES)
-DEFAULT_CONFIG = Path(__file__).parent / "configs" / "default.yaml"  # the demo run
-BARE_CONFIG = Path(__file__).parent / "configs" / "bare.yaml"  # nothing set: every field at its code default
+DEFAULT_CONFIG = Path(__file__).parent / "default.yaml"  # the demo run
+BARE_CONFIG = Path(__file__).parent / "bare.yaml"  # nothing set: every field at its code default
 
 
 class ComponentSpec(BaseModel):
@@ -116,25 +115,13 @@ def _validate(data: dict[str, Any], source: str) -> RunConfig:
         raise ConfigError(f"{source}: field '{'.'.join(loc)}': {err['msg']}{more}") from None
 
 
-def read_yaml(path: str | Path) -> dict[str, Any]:
-    """A YAML mapping from ``path``, with one-line errors for a missing file or bad syntax."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file '{path}' not found")
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark else ""
-        raise ConfigError(f"{path}: invalid YAML{where}: {getattr(exc, 'problem', exc)}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: the top level must be a mapping of fields, got {type(data).__name__}")
-    return data
-
-
 def apply_overrides(data: dict[str, Any], types: dict[str, str] | None = None, sets: list[str] = ()) -> dict[str, Any]:
-    """Return ``data`` with slot types replaced and ``key.path=value`` assignments applied."""
-    data = copy.deepcopy(data)
+    """Return ``data`` with slot types replaced (``--generator NAME``) and ``--set KEY.PATH=VALUE`` applied.
+
+    A slot given as a bare name (``flow: dis``) is expanded to ``{type: dis}`` before a ``--set`` reaches
+    into it; a ``--set`` into a slot that is not set at all asks for its type first.
+    """
+    data = dict(data)
     for slot, type_name in (types or {}).items():
         if type_name is None:
             continue
@@ -142,33 +129,17 @@ def apply_overrides(data: dict[str, Any], types: dict[str, str] | None = None, s
         old_type = old.get("type") if isinstance(old, dict) else old
         data[slot] = {"type": type_name} if old_type != type_name or not isinstance(old, dict) else old
     for item in sets:
-        if "=" not in item:
-            raise ConfigError(f"--set '{item}': expected KEY.PATH=VALUE")
-        key, raw = item.split("=", 1)
-        parts = [p for p in key.strip().split(".") if p]
-        if not parts:
-            raise ConfigError(f"--set '{item}': empty key")
-        try:
-            value = yaml.safe_load(raw) if raw.strip() else ""
-        except yaml.YAMLError:
-            value = raw
-        node = data
-        for i, part in enumerate(parts[:-1]):
-            nxt = node.get(part)
-            if isinstance(nxt, str) and i == 0 and part in SLOTS:
-                nxt = {"type": nxt}
-            if nxt is None:
-                if i == 0 and part in SLOTS:
-                    raise ConfigError(
-                        f"--set {key}: slot '{part}' is not set; give its type first (--{part.replace('_', '-')} NAME)"
-                    )
-                nxt = {}
-            if not isinstance(nxt, dict):
-                raise ConfigError(f"--set {key}: '{'.'.join(parts[: i + 1])}' is not a section")
-            node[part] = nxt
-            node = nxt
-        node[parts[-1]] = value
-    return data
+        parts, _ = parse_set(item)
+        slot = parts[0]
+        if len(parts) > 1 and slot in SLOTS:
+            if isinstance(data.get(slot), str):
+                data[slot] = {"type": data[slot]}
+            elif data.get(slot) is None:
+                raise ConfigError(
+                    f"--set {item.split('=', 1)[0]}: slot '{slot}' is not set; "
+                    f"give its type first (--{slot.replace('_', '-')} NAME)"
+                )
+    return apply_sets(data, sets)
 
 
 def load_config(path: str | Path | None = None, types: dict[str, str] | None = None, sets: list[str] = ()) -> RunConfig:
@@ -178,11 +149,8 @@ def load_config(path: str | Path | None = None, types: dict[str, str] | None = N
     return _validate(data, str(src))
 
 
-def resolve(config: RunConfig, registry=None) -> RunConfig:
-    """Validate every slot against its plugin's Config and fill in all defaults."""
-    from cogrobot.registry import get_registry
-
-    registry = registry or get_registry()
+def resolve(config: RunConfig, registry) -> RunConfig:
+    """Validate every slot against its plugin's Config and fill in all defaults (idempotent)."""
     updates = {}
     for slot, spec in config.slots().items():
         cls = registry.get(slot, spec.type)
@@ -191,4 +159,4 @@ def resolve(config: RunConfig, registry=None) -> RunConfig:
     return config.model_copy(update=updates)
 
 
-__all__ = ["ComponentSpec", "ConfigError", "PluginError", "RunConfig", "load_config", "resolve", "apply_overrides"]
+__all__ = ["SLOTS", "ComponentSpec", "RunConfig", "apply_overrides", "load_config", "resolve"]
