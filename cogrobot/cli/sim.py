@@ -1,6 +1,7 @@
 """``cogrobot sim``: scripted demonstrations, expert success rates, and pictures of the scenes.
 
 cogrobot sim demos   --sim robosuite --task two-arm-lift --episodes 100 --out data/demos/two-arm-lift
+cogrobot sim demos   --sim aloha --task transfer-cube --episodes 10 --geometry --out data/demos/cube
 cogrobot sim success --sim aloha --task transfer-cube --seeds 50
 cogrobot sim render  --sim aloha --task insertion --out scene.png
 cogrobot sim animate --sim robosuite --task two-arm-lift --out lift.gif
@@ -58,13 +59,22 @@ def sim():
 @click.option("--image-size", default=None, type=int, help="Camera image size (default: the simulator's, 64).")
 @click.option("--first-seed", default=0, show_default=True, help="Seed of the first attempt; then +1 per attempt.")
 @click.option("--max-attempts", default=None, type=int, help="Give up after this many attempts (default 2N+10).")
-def demos_cmd(sim_name, task, sets, episodes, out_dir, image_size, first_seed, max_attempts):
+@click.option(
+    "--geometry/--no-geometry",
+    default=False,
+    show_default=True,
+    help="Also store each step's depth, per-pixel body ids, body poses and camera (for exact flow; "
+    "one extra render per step, about 1.4-2.3x the file size; see docs/data.md).",
+)
+def demos_cmd(sim_name, task, sets, episodes, out_dir, image_size, first_seed, max_attempts, geometry):
     """Run the scripted expert and write only the successful episodes, with a summary."""
     from cogrobot.sim.demos import generate_demos
 
     s = _build(sim_name, task, image_size, sets)
     try:
-        summary = generate_demos(s, episodes, out_dir, first_seed=first_seed, max_attempts=max_attempts)
+        summary = generate_demos(
+            s, episodes, out_dir, first_seed=first_seed, max_attempts=max_attempts, geometry=geometry
+        )
     finally:
         s.close()
     click.echo(

@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from cogrobot.core.component import Component
+from cogrobot.core.types import SceneGeometry
 
 
 @dataclass
@@ -33,11 +34,18 @@ class Expert(ABC):
 
 
 class Simulator(Component, ABC):
-    """A task is chosen in the config; ``tasks`` maps each valid task name to its instruction."""
+    """A task is chosen in the config; ``tasks`` maps each valid task name to its instruction.
+
+    A simulator that can say what its camera sees in 3-D sets ``has_geometry`` and implements
+    :meth:`geometry` (exact optical flow and depth observations are computed from it); the others
+    keep the defaults and everything else works without it.
+    """
 
     kind = "simulator"
     _interface = True
     tasks: ClassVar[dict[str, str]] = {}
+    #: True when :meth:`geometry` returns the current step's depth, body ids, body poses and cameras.
+    has_geometry: ClassVar[bool] = False
 
     def __init__(self, config=None):
         self.config = self.parse_config(config)
@@ -72,6 +80,18 @@ class Simulator(Component, ABC):
     @abstractmethod
     def expert(self) -> Expert:
         """A scripted expert for the configured task."""
+
+    def geometry(self, cameras: list[str] | None = None) -> SceneGeometry:
+        """The geometry of the state the last observation showed, for ``cameras`` (None: the observation camera).
+
+        Returns a :class:`~cogrobot.core.types.SceneGeometry`: per camera (H, W = its image size)
+        ``depth`` (H, W) float32 metres along the optical axis, ``body`` (H, W) int16 body index per
+        pixel (-1 background, -2 drawn but bodiless), ``intrinsics`` (3, 3) K with pixel centres at
+        integer coordinates and ``extrinsics`` (4, 4) world-from-camera with OpenCV axes (x right,
+        y down, z forward); and ``body_pose`` (B, 3, 4) world-from-body ``[R | t]`` of all B bodies
+        with their ``body_names``. It must not change the simulation state.
+        """
+        raise NotImplementedError(f"simulator '{self.name}' does not provide scene geometry (has_geometry is False)")
 
     def close(self) -> None:
         """Release renderer and simulator resources."""

@@ -90,6 +90,7 @@ class AlohaSim(Simulator):
 
     name = "aloha"
     tasks = {k: v[1] for k, v in TASKS.items()}
+    has_geometry = True
     test_params = {"task": "transfer-cube", "image_size": 32, "horizon": 50}
 
     class Config(ComponentConfig):
@@ -134,6 +135,7 @@ class AlohaSim(Simulator):
         self._geom = {n: m.geom(n).id for n in self._contact_geoms()}
         self.failure: str | None = None
         self._steps = 0
+        self._body_names: tuple[str, ...] | None = None
 
     # -- Simulator ---------------------------------------------------------------------------
     @property
@@ -202,6 +204,26 @@ class AlohaSim(Simulator):
         from cogrobot.sim.aloha_experts import EXPERTS
 
         return EXPERTS[self.config.task]()
+
+    def geometry(self, cameras: list[str] | None = None):
+        """Depth, body ids, body poses and cameras of the current state (see :meth:`Simulator.geometry`).
+
+        One extra render per camera (segmentation colours and the depth buffer read together).
+        """
+        from cogrobot.core.errors import ConfigError
+        from cogrobot.sim.geometry import body_names, render_depth_and_body, scene_geometry
+
+        if self._renderer is None:
+            raise ConfigError("simulator 'aloha': geometry needs rendering (render: true)")
+        r, views = self._renderer, {}
+        for cam in cameras or [self.config.camera]:
+            r.update_scene(self.data, camera=cam)
+            if r._gl_context:
+                r._gl_context.make_current()
+            views[cam] = render_depth_and_body(self.model, r.scene, r._mjr_context, r._rect)
+        if self._body_names is None:
+            self._body_names = body_names(self.model)
+        return scene_geometry(self.model, self.data, views, self._body_names)
 
     def close(self) -> None:
         if self._renderer is not None:

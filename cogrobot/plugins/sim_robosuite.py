@@ -65,6 +65,7 @@ class RobosuiteSim(Simulator):
 
     name = "robosuite"
     tasks = {k: v[1] for k, v in TASKS.items()}
+    has_geometry = True
     test_params = {"task": "two-arm-lift", "image_size": 32, "horizon": 50}
 
     class Config(ComponentConfig):
@@ -161,6 +162,7 @@ class RobosuiteSim(Simulator):
         self.failure: str | None = None
         self._obs = None
         self._steps = 0
+        self._body_names: tuple[str, ...] | None = None
 
     # -- Simulator ---------------------------------------------------------------------------
     @property
@@ -225,6 +227,33 @@ class RobosuiteSim(Simulator):
                 f"tasks with experts: {choices(EXPERTS)}"
             )
         return EXPERTS[self.config.task]()
+
+    def geometry(self, cameras: list[str] | None = None):
+        """Depth, body ids, body poses and cameras of the current state (see :meth:`Simulator.geometry`).
+
+        One extra render per camera through robosuite's offscreen context (the one that rendered the
+        observation, so the same geom groups are drawn), rows flipped like the observation images
+        (``IMAGE_CONVENTION = "opencv"``).
+        """
+        import mujoco
+
+        from cogrobot.sim.geometry import body_names, render_depth_and_body, scene_geometry
+
+        if not self.config.render:
+            raise ConfigError("simulator 'robosuite': geometry needs rendering (render: true)")
+        ctx, s = self.env.sim._render_context_offscreen, self.config.image_size
+        views = {}
+        for cam in cameras or [self.config.camera]:
+            ctx.gl_ctx.make_current()
+            ctx.cam.type, ctx.cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, self.model.camera(cam).id
+            # the scene as robosuite's MjRenderContext.render builds it, then one segmentation draw
+            mujoco.mjv_updateScene(
+                self.model, self.data, ctx.vopt, ctx.pert, ctx.cam, mujoco.mjtCatBit.mjCAT_ALL, ctx.scn
+            )
+            views[cam] = render_depth_and_body(self.model, ctx.scn, ctx.con, mujoco.MjrRect(0, 0, s, s))
+        if self._body_names is None:
+            self._body_names = body_names(self.model)
+        return scene_geometry(self.model, self.data, views, self._body_names)
 
     def close(self) -> None:
         self.env.close()

@@ -3,6 +3,10 @@
 An episode records, per control step t, the observation before the step (image (H, W, 3) uint8,
 qpos (D,)) and the action commanded at t (D,), the ALOHA convention. A simulator that goes
 unstable (``sim.failure`` set) ends that episode as failed with the reason; generation goes on.
+
+With ``geometry`` (simulators whose ``has_geometry`` is set) each step also records what the
+observation camera saw in 3-D (:meth:`Simulator.geometry`: depth, body ids, body poses, camera),
+stored beside the frames (layout in :mod:`cogrobot.data.geometry`) for exact optical flow.
 """
 
 from __future__ import annotations
@@ -14,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cogrobot.core.types import Episode
+from cogrobot.core.errors import ConfigError
+from cogrobot.core.types import Episode, EpisodeGeometry
 
 
 @dataclass
@@ -28,15 +33,29 @@ class Rollout:
     reason: str = ""
     episode: Episode | None = None
     frames: list[np.ndarray] = field(default_factory=list)
+    geometry: EpisodeGeometry | None = None
+    geometry_seconds: float = 0.0
 
 
-def run_expert(sim, seed: int, record: bool = True) -> Rollout:
-    """Reset ``sim`` to ``seed`` and run its expert to the end of the plan or the horizon."""
+def check_geometry(sim) -> None:
+    """Raise :class:`ConfigError` unless ``sim`` can record scene geometry."""
+    if not getattr(sim, "has_geometry", False):
+        raise ConfigError(f"simulator '{sim.name}' does not provide scene geometry; record without --geometry")
+
+
+def run_expert(sim, seed: int, record: bool = True, geometry: bool = False) -> Rollout:
+    """Reset ``sim`` to ``seed`` and run its expert to the end of the plan or the horizon.
+
+    ``geometry`` (with ``record``) also records :meth:`Simulator.geometry` of every recorded step.
+    """
+    if geometry and record:
+        check_geometry(sim)
     t0 = time.perf_counter()
     obs = sim.reset(seed)
     expert = sim.expert()
     expert.reset(sim)
-    images, qpos, actions = [], [], []
+    images, qpos, actions, scenes = [], [], [], []
+    geo_seconds = 0.0
     horizon = int(getattr(sim.config, "horizon", 10**9))
     reason = ""
     while len(actions) < horizon:
@@ -46,6 +65,10 @@ def run_expert(sim, seed: int, record: bool = True) -> Rollout:
         if record:
             images.append(obs.image)
             qpos.append(obs.qpos)
+            if geometry:
+                tg = time.perf_counter()
+                scenes.append(sim.geometry())
+                geo_seconds += time.perf_counter() - tg
         actions.append(np.asarray(action, np.float32))
         obs = sim.step(action)
         failure = getattr(sim, "failure", None)
@@ -77,34 +100,48 @@ def run_expert(sim, seed: int, record: bool = True) -> Rollout:
         "" if success else reason,
         episode,
         images + [obs.image] if record else [],
+        EpisodeGeometry.stack(scenes) if scenes else None,
+        geo_seconds,
     )
 
 
 def generate_demos(
-    sim, episodes: int, out: str | Path, first_seed: int = 0, max_attempts: int | None = None, progress: bool = True
+    sim,
+    episodes: int,
+    out: str | Path,
+    first_seed: int = 0,
+    max_attempts: int | None = None,
+    progress: bool = True,
+    geometry: bool = False,
 ) -> dict:
     """Write ``episodes`` successful demonstrations to ``out/episode_XXXX.hdf5``; returns a summary.
 
     Seeds ``first_seed, first_seed + 1, ...`` are tried until enough succeed or ``max_attempts``
     (default ``2 * episodes + 10``) is reached. Failed attempts are counted by reason, not written.
+    ``geometry`` stores each step's scene geometry too (:mod:`cogrobot.data.geometry`).
     """
     from tqdm import tqdm
 
-    from cogrobot.data.episodes import write_episode
+    from cogrobot.data.geometry import write_episode_with_geometry
     from cogrobot.io import write_json
 
+    if geometry:
+        check_geometry(sim)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     max_attempts = max_attempts or 2 * episodes + 10
     reasons: Counter = Counter()
     ok, attempts, seconds, t0 = 0, 0, 0.0, time.perf_counter()
+    geo_seconds, steps = 0.0, 0
     bar = tqdm(total=episodes, desc=f"{sim.name}/{sim.config.task}", unit="demo", disable=not progress)
     while ok < episodes and attempts < max_attempts:
-        roll = run_expert(sim, first_seed + attempts, record=True)
+        roll = run_expert(sim, first_seed + attempts, record=True, geometry=geometry)
         attempts += 1
         seconds += roll.seconds
+        geo_seconds += roll.geometry_seconds
+        steps += roll.steps
         if roll.success:
-            write_episode(out / f"episode_{ok:04d}.hdf5", roll.episode)
+            write_episode_with_geometry(out / f"episode_{ok:04d}.hdf5", roll.episode, roll.geometry)
             ok += 1
             bar.update(1)
         else:
@@ -124,6 +161,8 @@ def generate_demos(
         "seconds_per_success": total / max(ok, 1),
         "first_seed": first_seed,
         "failures": dict(reasons),
+        "geometry": bool(geometry),
+        "geometry_ms_per_step": 1000 * geo_seconds / max(steps, 1) if geometry else None,
         "config": sim.config.model_dump(mode="json"),
     }
     write_json(out / "summary.json", summary)
