@@ -32,11 +32,8 @@ def describe(component: Component) -> dict[str, Any]:
     }
 
 
-def rebuild(desc: dict[str, Any], registry=None) -> Component:
-    """Inverse of :func:`describe` (fresh weights)."""
-    from cogrobot.registry import get_registry
-
-    registry = registry or get_registry()
+def rebuild(desc: dict[str, Any], registry) -> Component:
+    """Inverse of :func:`describe` (fresh weights), every component looked up by name in ``registry``."""
     init = {
         k: rebuild(v, registry) if isinstance(v, dict) and {"kind", "type", "config"} <= v.keys() else v
         for k, v in desc.get("init", {}).items()
@@ -57,7 +54,7 @@ def save(component: Component, directory: str | Path, extra: dict[str, torch.Ten
     return directory
 
 
-def load(directory: str | Path, registry=None, map_location: str = "cpu") -> Component:
+def load(directory: str | Path, registry, map_location: str = "cpu") -> Component:
     """Rebuild a saved component by name and load its weights (strictly: every tensor must match)."""
     directory = Path(directory)
     cfg_path = directory / "config.json"

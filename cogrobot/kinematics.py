@@ -17,13 +17,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
 from pydantic import Field
 
 from cogrobot.core.component import ComponentConfig
+from cogrobot.core.embodiment import Embodiment
 from cogrobot.core.errors import ConfigError, choices
+from cogrobot.core.types import ActionLayout
 
 #: Range used to draw random retries for joints without finite limits (continuous joints).
 UNBOUNDED_RANGE = math.pi
@@ -334,3 +337,49 @@ class Placement(ComponentConfig):
 
     def matrix(self) -> np.ndarray:
         return pose_from_xyz_rpy(self.xyz, self.rpy)
+
+
+SIDES = ("left", "right")
+
+
+class IKConfig(ComponentConfig):
+    """Settings of the batched pytorch-kinematics IK."""
+
+    pos_tolerance: float = Field(1e-3, gt=0, description="IK position tolerance, metres.")
+    rot_tolerance: float = Field(1e-2, gt=0, description="IK rotation tolerance, radians.")
+    retries: int = Field(10, ge=1, description="IK attempts per target: the seed plus random configurations.")
+    iterations: int = Field(60, ge=1, description="Maximum damped-least-squares iterations per IK solve.")
+
+    def settings(self) -> IKSettings:
+        return IKSettings(self.pos_tolerance, self.rot_tolerance, self.retries, self.iterations)
+
+
+class TwoArmEmbodiment(Embodiment):
+    """An Embodiment of two arms with one gripper each: ``self.arms`` is an :class:`ArmPair`, ``arm_joints``
+    names one arm's joints (joint names are ``<side>_<joint>`` and ``<side>_gripper``; grippers 0..1)."""
+
+    _interface = True
+    arm_joints: tuple[str, ...] = ()
+
+    @property
+    def layout(self) -> ActionLayout:
+        return ActionLayout(left_arm=len(self.arm_joints), right_arm=len(self.arm_joints))
+
+    @cached_property
+    def _names(self) -> list[str]:
+        return [f"{s}_{j}" for s in SIDES for j in (*self.arm_joints, "gripper")]
+
+    @property
+    def joint_names(self) -> list[str]:
+        return list(self._names)
+
+    def limits(self) -> tuple[np.ndarray, np.ndarray]:
+        lo_l, hi_l = self.arms.chain("left").limits()
+        lo_r, hi_r = self.arms.chain("right").limits()
+        return self.layout.join(lo_l, [0.0], lo_r, [0.0]), self.layout.join(hi_l, [1.0], hi_r, [1.0])
+
+    def fk(self, arm, q):
+        return self.arms.fk(arm, q)
+
+    def ik(self, arm, target, seed):
+        return self.arms.ik(arm, target, seed)

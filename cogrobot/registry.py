@@ -1,7 +1,8 @@
 """The live plugin registry: loads built-in and third-party plugins and builds components by name.
 
-- Built-ins come from ``cogrobot.plugins.BUILTIN_MODULES``; third-party plugins from the entry-point
-  group ``cogrobot``.
+- Built-ins come from :data:`BUILTIN_MODULES`, an explicit list (no import side effect decides what
+  exists); third-party plugins from the entry-point group ``cogrobot``. Nothing imports a plugin
+  module by name anywhere else: components are looked up here.
 - ``COGROBOT_DISABLED_PLUGINS=a,b`` blocks plugin modules (entry-point names) or single components.
 - A plugin module that fails to import, has a misspelt hook (``check_pending``) or raises while
   registering is listed as ``broken`` with its error; everything else keeps working.
@@ -22,6 +23,19 @@ from cogrobot import __version__, hookspecs
 from cogrobot.core import INTERFACES, Component
 from cogrobot.core.errors import PluginError, choices
 
+#: The built-in plugin modules, each registering components through the hooks in cogrobot.hookspecs.
+BUILTIN_MODULES: tuple[str, ...] = (
+    "cogrobot.plugins.conditioners",
+    "cogrobot.plugins.text_encoders",
+    "cogrobot.plugins.generators",
+    "cogrobot.plugins.policies",
+    "cogrobot.plugins.embodiment_realman",
+    "cogrobot.plugins.flow_opencv",
+    "cogrobot.plugins.flow_raft",
+    "cogrobot.plugins.sim_robosuite",
+    "cogrobot.plugins.sim_aloha",
+    "cogrobot.plugins.embodiments",
+)
 DISABLE_ENV = "COGROBOT_DISABLED_PLUGINS"
 ENTRY_POINT_GROUP = "cogrobot"
 
@@ -80,8 +94,6 @@ class Registry:
 
     def __post_init__(self) -> None:
         if self.builtins is None:
-            from cogrobot.plugins import BUILTIN_MODULES
-
             self.builtins = BUILTIN_MODULES
         if self.disabled is None:
             self.disabled = frozenset(n.strip() for n in os.environ.get(DISABLE_ENV, "").split(",") if n.strip())

@@ -5,10 +5,10 @@ import json
 import yaml
 from click.testing import CliRunner
 
-from cogrobot.ablate import aggregate, markdown, parse_over, variants
 from cogrobot.cli import main
 from cogrobot.data.episodes import write_episode
 from cogrobot.data.synthetic import synthetic_episode
+from cogrobot.experiment.ablate import aggregate, markdown, parse_over, variants
 
 TINY = {
     "flow": {"type": "dis"},

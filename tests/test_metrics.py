@@ -132,7 +132,8 @@ def test_unavailable_metrics_are_notices_not_numbers(tmp_path):
         assert "mean" not in r["metrics"][name] and "value" not in r["metrics"][name]
     assert "missing.safetensors" in r["metrics"]["lpips"]["reason"]
     assert all(c["lpips"] is None for c in r["clips"])
-    path = write_metrics(tmp_path / "run", r)
+    (tmp_path / "run").mkdir()
+    path = write_metrics(r, tmp_path / "run" / "metrics.json", tmp_path / "run" / "metrics.md")
     md = (tmp_path / "run" / "metrics.md").read_text()
     assert path.name == "metrics.json" and md.count("| unavailable |") == 4 and "t-interval" in md
     assert md.count("| n/a |") == 3  # the ground-truth-flow and autoencoder diagnostics do not apply here

@@ -10,8 +10,7 @@ from pathlib import Path
 import pytest
 
 from cogrobot.core.errors import PluginError
-from cogrobot.plugins import BUILTIN_MODULES
-from cogrobot.registry import DISABLE_ENV, Registry
+from cogrobot.registry import BUILTIN_MODULES, DISABLE_ENV, Registry
 
 COGROBOT = str(Path(sys.executable).with_name("cogrobot"))
 

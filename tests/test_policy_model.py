@@ -115,7 +115,7 @@ def test_normalisers_round_trip_through_checkpoint(tmp_path):
     images, state, goal = inputs(policy)
     before = predict(policy, images, state, goal)
     checkpoint.save(policy, tmp_path / "ckpt")
-    loaded = checkpoint.load(tmp_path / "ckpt").eval()
+    loaded = checkpoint.load(tmp_path / "ckpt", get_registry()).eval()
     assert type(loaded) is GoalDiffusionPolicy and (loaded.action_dim, loaded.state_dim) == (DA, DS)
     for key in ("action_norm.min", "action_norm.max", "state_norm.min", "state_norm.max"):
         torch.testing.assert_close(loaded.state_dict()[key], policy.state_dict()[key])

@@ -10,13 +10,16 @@ import torch
 from click.testing import CliRunner
 
 from cogrobot import checkpoint
+from cogrobot.assembler import Assembler
 from cogrobot.cli import main
 from cogrobot.config import BARE_CONFIG, load_config
-from cogrobot.core import DataError
+from cogrobot.core.errors import ConfigError
 from cogrobot.data.episodes import write_episode
 from cogrobot.data.synthetic import synthetic_episode
 from cogrobot.policy.model import TINY
-from cogrobot.policy.train import build_policy_task, load_trained_policy
+from cogrobot.policy.train import build_policy_task
+from cogrobot.registry import get_registry
+from cogrobot.rundir import load_policy
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -60,8 +63,8 @@ def test_train_policy_writes_a_loadable_model_and_resumes(tmp_path):
     assert np.isfinite(open_loop) and open_loop > 0
     data = json.loads((out / "data.json").read_text())
     assert data["files"] == 2 and data["samples"] == 24 and data["goal_horizon"] == 32
-    policy = checkpoint.load(out / "model")
-    again_loaded = load_trained_policy(run)
+    policy = checkpoint.load(out / "model", get_registry())
+    again_loaded = load_policy(run, get_registry())
     assert not again_loaded.training and again_loaded.name == "goal-diffusion"
     torch.testing.assert_close(again_loaded.action_norm.max, policy.action_norm.max)
     assert policy.name == "goal-diffusion" and policy.action_dim == 6 and policy.image_size == TINY["image_size"]
@@ -88,8 +91,8 @@ def test_train_policy_errors_are_one_line(tmp_path):
     write_episode(empty / "ep.hdf5", synthetic_episode(6, size=16, dim=4))
     result = CliRunner().invoke(main, ["train", "policy", "--episodes", str(empty), "--run-dir", str(tmp_path / "r")])
     assert result.exit_code == 2 and "has no policy" in result.output
-    with pytest.raises(DataError, match="no trained policy"):
-        load_trained_policy(tmp_path / "r")
+    with pytest.raises(ConfigError, match="no trained policy"):
+        load_policy(tmp_path / "r", get_registry())
 
 
 def test_diffusion_policy_task_has_no_goals(tmp_path):
@@ -99,7 +102,7 @@ def test_diffusion_policy_task_has_no_goals(tmp_path):
         {"policy": "diffusion-policy"},
         [f"policy.{k}={json.dumps(v)}" for k, v in TINY.items()],
     )
-    task, dataset, paths = build_policy_task(config, tmp_path)
+    task, dataset, paths = build_policy_task(Assembler(config, get_registry()), tmp_path)
     assert not task.model.uses_goal and not dataset.with_goal and len(paths) == 1
     batch = next(iter(task.loader(0)))
     assert batch.goal is None and batch.actions.shape == (8, TINY["horizon"], 4)

@@ -47,7 +47,7 @@ def make_report(run_dir, with_rollouts=True):
         Sample("val-1", torch.from_numpy(gt).permute(0, 3, 1, 2).float() / 255, fv, None, pred),
     ]
     rollouts = [Animation("rollout 0", [("predicted plan", pred), ("executed", gt[:5])])] if with_rollouts else None
-    return write_report(run_dir, "name: demo\nseed: 0\n", run_dir / "logs", metrics, samples, rollouts)
+    return write_report(run_dir / "report.html", "name: demo\nseed: 0\n", run_dir / "logs", metrics, samples, rollouts)
 
 
 def gifs(page: str) -> list[Image.Image]:
@@ -78,7 +78,7 @@ def test_report_is_self_contained_with_all_sections(tmp_path):
 def test_report_without_rollouts_or_metrics(tmp_path):
     page = make_report(tmp_path / "run", with_rollouts=False).read_text()
     assert "Policy rollouts" not in page
-    bare = write_report(tmp_path / "bare", "name: x\n", [], None, []).read_text()
+    bare = write_report(tmp_path / "bare" / "report.html", "name: x\n", [], None, []).read_text()
     assert "No metrics were computed" in bare and "No loss records" in bare and "No validation samples" in bare
 
 

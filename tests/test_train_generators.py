@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from PIL import Image
 from safetensors.torch import load_file
 
+from cogrobot.assembler import Assembler
 from cogrobot.cli import main
 from cogrobot.config import BARE_CONFIG as BARE
 from cogrobot.config import load_config
@@ -19,7 +20,10 @@ from cogrobot.data.episodes import write_episode
 from cogrobot.data.prepare import prepare_dataset
 from cogrobot.data.store import load_normalizer, open_split
 from cogrobot.data.synthetic import synthetic_episode
-from cogrobot.train.tasks import autoencoder_weights, train
+from cogrobot.plugins.flow_opencv import DISFlow
+from cogrobot.registry import get_registry
+from cogrobot.rundir import RunDir
+from cogrobot.train.tasks import train as train_task
 
 TINY = [
     "generator.size=tiny",
@@ -43,6 +47,14 @@ def config(*sets: str, conditioner: str = "concat"):
     )
 
 
+def train(task, cfg, run_dir, data_dir, **kw):
+    return train_task(task, Assembler(cfg, get_registry()), RunDir(run_dir), data_dir, **kw)
+
+
+def autoencoder_weights(run_dir):
+    return RunDir(run_dir).autoencoder_weights
+
+
 def losses(folder) -> list[float]:
     return [json.loads(ln)["loss"] for ln in (folder / "log.jsonl").read_text().splitlines()]
 
@@ -54,7 +66,11 @@ def data(tmp_path_factory):
         ep = synthetic_episode(steps=30, size=32, velocity=(1.0 + 0.5 * i, 0.5), seed=i, instruction=f"task {i % 2}")
         write_episode(root / "eps" / f"ep{i}.hdf5", ep)
     prepare_dataset(
-        root / "eps", root / "data", {"size": 16, "num_frames": 5, "workers": 1, "val_fraction": 0.34}, progress=False
+        root / "eps",
+        root / "data",
+        {"size": 16, "num_frames": 5, "workers": 1, "val_fraction": 0.34},
+        DISFlow(),
+        progress=False,
     )
     return root / "data"
 
@@ -197,7 +213,6 @@ def test_cached_latents_train_the_same_as_encoding_every_batch(tmp_path, run, da
     import shutil
 
     from cogrobot.train.latents import describe
-    from cogrobot.train.tasks import latent_cache_root
 
     curves = {}
     for cached in (False, True):
@@ -209,21 +224,19 @@ def test_cached_latents_train_the_same_as_encoding_every_batch(tmp_path, run, da
         train(task, config(f"train.cache_latents={str(cached).lower()}"), run_dir, data, log=lambda s: None)
         curves[cached] = losses(run_dir / "train" / task)
     assert curves[True] == pytest.approx(curves[False], rel=1e-4)
-    folders = list(latent_cache_root(run_dir).iterdir())
+    folders = list(RunDir(run_dir).latent_cache.iterdir())
     assert len(folders) == 1 and folders[0].parent.parent == run_dir / "train" / "autoencoder"
     meta = describe(folders[0])
     assert meta["clips"] == len(open_split(data, "train")["start"]) and "first_frame" in meta["kinds"]
-    assert not list(latent_cache_root(tmp_path / "cached-False").glob("*"))  # off means off
+    assert not list(RunDir(tmp_path / "cached-False").latent_cache.glob("*"))  # off means off
 
 
 def test_latent_cache_is_reused_and_keyed_by_the_autoencoder(tmp_path, run, data):
     from cogrobot.data.dataset import PreparedDataset
-    from cogrobot.registry import get_registry
     from cogrobot.train.latents import cache_key, cached_latents
-    from cogrobot.train.tasks import build_generator
+    from cogrobot.train.tasks import task_generator
 
-    cfg = config()
-    gen = build_generator("text-to-flow", cfg, get_registry(), 32, run)
+    gen = task_generator("text-to-flow", Assembler(config(), get_registry()), RunDir(run))
     clips = PreparedDataset(data, "train")
     logs = []
     first = cached_latents(

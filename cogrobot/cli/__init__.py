@@ -1,6 +1,9 @@
-"""The ``cogrobot`` command line. Subcommands load lazily so ``--help`` stays fast.
+"""The ``cogrobot`` command line: a thin layer of click options over the library. Subcommands load lazily
+so ``--help`` stays fast.
 
-Every :class:`~cogrobot.core.errors.CogrobotError` is printed as one line and exits 2.
+The CLI is the edge where the plugin registry is looked up (``get_registry()``) and handed down; a
+command parses its options, calls one library function and prints. Every
+:class:`~cogrobot.core.errors.CogrobotError` is printed as one line and exits 2.
 """
 
 from __future__ import annotations

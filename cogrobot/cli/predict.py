@@ -43,11 +43,13 @@ import click
 @click.option("--device", default="cpu", show_default=True, help="Torch device, e.g. cuda.")
 def predict(run_dir, frame, text, out_dir, video_model, steps, seed, fmt, device):
     """Write the generated flow video, the decoded flow (pixels) and the predicted clip for FRAME + TEXT."""
-    from cogrobot.train.predict import predict as run_predict
-    from cogrobot.train.predict import read_frame
+    from cogrobot.control.predict import predict as run_predict
+    from cogrobot.control.predict import read_frame
+    from cogrobot.registry import get_registry
 
     record = run_predict(
         run_dir,
+        get_registry(),
         read_frame(frame),
         text,
         out_dir,

@@ -33,12 +33,13 @@ def show(config):
 @click.option("--force", is_flag=True, help="Redo every stage, even in a directory of another config.")
 def run(config, run_dir, force):
     """Resolve the config, build every component and run the experiment's stages."""
-    from cogrobot.pipeline import run_pipeline
+    from cogrobot.experiment.stages import run_experiment
+    from cogrobot.registry import get_registry
 
-    ctx = run_pipeline(config, run_dir, force=force, log=click.echo)
-    click.echo(f"run directory: {ctx.run_dir}")
+    ctx = run_experiment(config, run_dir, registry=get_registry(), force=force, log=click.echo)
+    click.echo(f"run directory: {ctx.run.root}")
     if "evaluate" in ctx.results:
-        click.echo((ctx.run_dir / "metrics.md").read_text(), nl=False)
+        click.echo(ctx.run.metrics_table.read_text(), nl=False)
     if "report" in ctx.results:
         click.echo(f"report: {ctx.results['report']['report']} (open it in a browser)")
 
@@ -63,8 +64,9 @@ def run(config, run_dir, force):
 )
 def ablate(configs, over, seeds, sets, out):
     """Run CONFIGS (one per dataset; default: the embedded config) over variants and seeds; write a table."""
-    from cogrobot.ablate import run_ablation
+    from cogrobot.experiment.ablate import run_ablation
+    from cogrobot.registry import get_registry
 
-    result = run_ablation(list(configs) or [None], list(over), seeds, out, list(sets), log=click.echo)
+    result = run_ablation(list(configs) or [None], list(over), seeds, out, get_registry(), list(sets), log=click.echo)
     click.echo((Path(out) / "ablation.md").read_text(), nl=False)
     click.echo(f"{len(result['runs'])} runs; table in {Path(out) / 'ablation.md'}")

@@ -119,14 +119,15 @@ def success_cmd(sim_name, task, sets, seeds, first_seed, as_json):
 @click.option("--image-size", default=256, show_default=True, help="Rendered size in pixels.")
 def render_cmd(sim_name, task, sets, out, seed, image_size):
     """Render the initial scene of a task to a PNG."""
-    from cogrobot.sim.media import write_png
+    from cogrobot import media
 
+    media.checked_path(out, media.IMAGE_SUFFIXES)
     s = _build(sim_name, task, image_size, sets)
     try:
         obs = s.reset(seed)
     finally:
         s.close()
-    write_png(out, obs.image)
+    media.write_image(out, obs.image)
     click.echo(f"{s.name}/{s.config.task} seed {seed}: '{s.instruction}' -> {out}")
 
 
@@ -138,14 +139,15 @@ def render_cmd(sim_name, task, sets, out, seed, image_size):
 @click.option("--every", default=2, show_default=True, help="Keep every k-th frame.")
 def animate_cmd(sim_name, task, sets, out, seed, image_size, every):
     """Run the scripted expert once and write an animation of the demonstration."""
+    from cogrobot import media
     from cogrobot.sim.demos import run_expert
-    from cogrobot.sim.media import write_animation
 
+    media.checked_path(out, media.ANIMATION_SUFFIXES)
     s = _build(sim_name, task, image_size, sets)
     try:
         roll = run_expert(s, seed, record=True)
     finally:
         s.close()
-    write_animation(out, roll.frames[::every], fps=s.control_hz / every)
+    media.write_animation(out, roll.frames[::every], fps=s.control_hz / every)
     state = "success" if roll.success else f"failed ({roll.reason})"
     click.echo(f"{s.name}/{s.config.task} seed {seed}: {roll.steps} steps, {state} -> {out}")

@@ -1,8 +1,9 @@
-"""``cogrobot train autoencoder | text-to-flow | flow-to-video | sft``.
+"""``cogrobot train autoencoder | text-to-flow | flow-to-video | sft | policy``.
 
 Every subcommand takes the run config options (``--config``, ``--generator``, ``--set train.lr=...``),
-the prepared dataset (``--data``) and the run directory; it trains into ``<run_dir>/train/<task>/``.
-The same command under ``torchrun --nproc_per_node N`` trains with DDP.
+its data (``--data`` prepared clips, or ``--episodes`` for the policy) and the run directory; it trains
+into the run's ``train/<task>/``. The same command under ``torchrun --nproc_per_node N`` trains with DDP.
+Import-light (click only): a command loads torch and the training code when it runs.
 """
 
 from __future__ import annotations
@@ -20,6 +21,46 @@ def train():
     """Train the run's autoencoder and generators on a prepared dataset."""
 
 
+def _run_options(fn):
+    fn = click.option("--steps", type=int, default=None, help="Shortcut for --set train.per_task.<task>.steps=N.")(fn)
+    fn = click.option(
+        "--init-from",
+        type=click.Path(exists=True),
+        default=None,
+        help="Start from this checkpoint / training folder / model folder's weights (two-stage fine-tuning).",
+    )(fn)
+    fn = click.option(
+        "--resume", is_flag=True, help="Continue from the newest checkpoint of this task (same loss curve)."
+    )(fn)
+    return click.option(
+        "--run-dir",
+        type=click.Path(file_okay=False),
+        default=None,
+        help="Run directory (default: <output_dir>/<name>).",
+    )(fn)
+
+
+def _prepare(config, task: str, run_dir, steps):
+    """The run's assembler (``--steps`` applied to ``task``) and run directory."""
+    from pathlib import Path
+
+    from cogrobot.assembler import Assembler
+    from cogrobot.registry import get_registry
+    from cogrobot.rundir import RunDir
+
+    if steps is not None:
+        per_task = {**config.train.per_task, task: {**config.train.per_task.get(task, {}), "steps": steps}}
+        config = config.model_copy(update={"train": config.train.model_copy(update={"per_task": per_task})})
+    return Assembler(config, get_registry()), RunDir(run_dir or Path(config.output_dir) / config.name)
+
+
+def _report(result) -> None:
+    from cogrobot.train.loop import dist_info
+
+    if dist_info()[0] == 0:
+        click.echo(json.dumps(result, indent=1, default=str))
+
+
 def _task_command(task: str, summary: str):
     @train.command(task, help=summary)
     @config_options
@@ -30,33 +71,12 @@ def _task_command(task: str, summary: str):
         type=click.Path(file_okay=False, exists=True),
         help="Prepared dataset folder (from 'cogrobot data prepare').",
     )
-    @click.option(
-        "--run-dir",
-        type=click.Path(file_okay=False),
-        default=None,
-        help="Run directory (default: <output_dir>/<name>).",
-    )
-    @click.option("--resume", is_flag=True, help="Continue from the newest checkpoint of this task (same loss curve).")
-    @click.option(
-        "--init-from",
-        type=click.Path(exists=True),
-        default=None,
-        help="Start from this checkpoint / training folder / model folder's weights (two-stage fine-tuning).",
-    )
-    @click.option("--steps", type=int, default=None, help="Shortcut for --set train.steps=N.")
+    @_run_options
     def command(config, data_dir, run_dir, resume, init_from, steps):
-        from pathlib import Path
-
-        from cogrobot.train.loop import dist_info
         from cogrobot.train.tasks import train as run_training
 
-        if steps is not None:
-            per_task = {**config.train.per_task, task: {**config.train.per_task.get(task, {}), "steps": steps}}
-            config = config.model_copy(update={"train": config.train.model_copy(update={"per_task": per_task})})
-        run_dir = Path(run_dir) if run_dir else Path(config.output_dir) / config.name
-        result = run_training(task, config, run_dir, data_dir, resume=resume, init_from=init_from, log=click.echo)
-        if dist_info()[0] == 0:
-            click.echo(json.dumps({k: v for k, v in result.items()}, indent=1, default=str))
+        assembler, run = _prepare(config, task, run_dir, steps)
+        _report(run_training(task, assembler, run, data_dir, resume=resume, init_from=init_from, log=click.echo))
 
     return command
 
@@ -70,6 +90,19 @@ _SUMMARIES = {
 for _task in TASKS:
     _task_command(_task, _SUMMARIES[_task])
 
-from cogrobot.policy.cli import policy as _policy_command  # noqa: E402  (click only; torch loads when it runs)
 
-train.add_command(_policy_command)
+@train.command("policy")
+@config_options
+@click.option(
+    "--episodes",
+    required=True,
+    type=click.Path(exists=True),
+    help="Episode file or folder of HDF5 episodes (e.g. from 'cogrobot sim demos').",
+)
+@_run_options
+def policy(config, episodes, run_dir, resume, init_from, steps):
+    """Train the run's goal policy (goal-diffusion or diffusion-policy) on demonstration episodes."""
+    from cogrobot.policy.train import TASK, train_policy
+
+    assembler, run = _prepare(config, TASK, run_dir, steps)
+    _report(train_policy(assembler, run, episodes, resume=resume, init_from=init_from, log=click.echo))

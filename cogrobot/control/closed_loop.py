@@ -19,7 +19,7 @@ import numpy as np
 
 from cogrobot.config.evaluation import ClosedLoopConfig
 from cogrobot.control.planner import Planner
-from cogrobot.core import GoalPolicy, Simulator
+from cogrobot.core import Simulator
 from cogrobot.io import write_json
 
 STAGES = ("flow", "video", "policy", "simulator")
@@ -132,7 +132,7 @@ def summarize_rollouts(rollouts: list[Rollout], cfg: ClosedLoopConfig) -> dict:
     }
 
 
-def side_by_side(r: Rollout) -> np.ndarray:
+def goal_beside_frame(r: Rollout) -> np.ndarray:
     """(T, H, 2W, 3) uint8: the goal frame the policy was given | the frame it saw."""
     frames = []
     for seen, goal in zip(r.frames, r.plans):
@@ -173,20 +173,16 @@ def evaluate(
 
 def write_outputs(out_dir: Path, recorded: list[Rollout], summary: dict) -> None:
     """eval.json, one GIF per recorded rollout (goal | executed) and a report.html showing them."""
-    import imageio.v2 as imageio
-
     from cogrobot.eval.animate import Animation
     from cogrobot.eval.report import write_report
+    from cogrobot.media import write_animation
 
     out_dir.mkdir(parents=True, exist_ok=True)
     animations, panels = [], []
     for r in recorded:
         if not r.frames:
             continue
-        path = out_dir / f"rollout_seed{r.seed}_run{r.run}.gif"
-        tmp = path.with_name(path.name + ".tmp.gif")
-        imageio.mimsave(tmp, list(side_by_side(r)), duration=0.1, loop=0)
-        tmp.replace(path)
+        path = write_animation(out_dir / f"rollout_seed{r.seed}_run{r.run}.gif", goal_beside_frame(r), fps=10)
         animations.append(path.name)
         verdict = "success" if r.success else f"failed: {r.reason}"
         panels.append(
@@ -203,7 +199,7 @@ def write_outputs(out_dir: Path, recorded: list[Rollout], summary: dict) -> None
     import json
 
     write_report(
-        out_dir,
+        out_dir / "report.html",
         json.dumps(table, indent=1),
         [],
         None,
@@ -214,7 +210,74 @@ def write_outputs(out_dir: Path, recorded: list[Rollout], summary: dict) -> None
     return summary
 
 
-__all__ = ["ClosedLoopConfig", "Rollout", "evaluate", "rollout", "summarize_rollouts", "wilson_interval", "GoalPolicy"]
+def evaluate_trained(
+    registry,
+    sim_name: str,
+    sim_params: dict,
+    policy_path: str | Path,
+    planner_spec: str | None,
+    cfg: ClosedLoopConfig,
+    out: str | Path | None = None,
+    *,
+    sample_steps: int = 10,
+    frame_interval: int = 2,
+) -> tuple[dict, Path]:
+    """``cogrobot eval``: a trained policy (with its planner) closed loop in simulator ``sim_name``.
+
+    ``planner_spec`` is a video run directory, ``oracle`` or None (see :func:`~cogrobot.control.planner.load_planner`);
+    a goal-conditioned policy needs one, others ignore it. Writes ``eval.json``, animations and report.html
+    into ``out`` (default: the policy run's ``eval/<sim>-<task>-<planner>``); returns the summary and ``out``.
+    """
+    from cogrobot.control.planner import load_planner
+    from cogrobot.core.errors import ConfigError
+    from cogrobot.policy.control import RecedingHorizon
+    from cogrobot.rundir import RunDir, load_policy
+
+    policy = load_policy(policy_path, registry)
+    plan = load_planner(planner_spec, registry, steps=sample_steps, frame_interval=frame_interval)
+    if policy.uses_goal and plan is None:
+        raise ConfigError(f"policy '{policy.name}' is goal-conditioned: give --planner RUN or --planner oracle")
+    if not policy.uses_goal:
+        plan = None
+    sim = registry.build("simulator", sim_name, sim_params)
+    try:
+        label = "none" if plan is None else ("oracle" if planner_spec == "oracle" else Path(planner_spec).name)
+        out = Path(out) if out else RunDir(policy_path).eval_dir(f"{sim_name}-{sim.config.task}-{label}")
+        summary = evaluate(sim, lambda: RecedingHorizon(policy), plan, cfg, out)
+        summary.update(
+            policy=str(policy_path), planner=label, policy_type=policy.name, simulator=sim_name, task=sim.config.task
+        )
+    finally:
+        sim.close()
+    write_json(out / "eval.json", summary)
+    return summary, out
+
+
+def read_eval_summary(path: str | Path) -> dict:
+    """An ``eval.json`` written by :func:`evaluate_trained` (or the folder holding it)."""
+    from cogrobot.core.errors import ConfigError
+    from cogrobot.io import read_json
+
+    path = Path(path) / "eval.json" if Path(path).is_dir() else Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no eval.json (run 'cogrobot eval' first)")
+    data = read_json(path)
+    if "mean" not in data or "task" not in data:
+        raise ConfigError(f"{path}: not an eval.json written by 'cogrobot eval' (no 'mean' or 'task')")
+    return data
+
+
+__all__ = [
+    "ClosedLoopConfig",
+    "Rollout",
+    "evaluate",
+    "evaluate_trained",
+    "read_eval_summary",
+    "rollout",
+    "success_table",
+    "summarize_rollouts",
+    "wilson_interval",
+]
 
 
 def success_table(summaries: list[dict], labels: list[str] | None = None) -> str:

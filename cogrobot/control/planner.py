@@ -21,8 +21,10 @@ import numpy as np
 import torch
 
 from cogrobot.core import Simulator, TextEncoder, VideoGenerator
+from cogrobot.core.errors import ConfigError
 from cogrobot.data.clips import resize_frames
-from cogrobot.data.dataset import to_unit
+from cogrobot.data.dataset import to_uint8, to_unit
+from cogrobot.rundir import RunDir
 
 
 @dataclass
@@ -55,11 +57,6 @@ def _to_model(frame: np.ndarray, size: tuple[int, int], device) -> torch.Tensor:
         else:
             frame = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
     return torch.from_numpy(frame).permute(2, 0, 1)[None].float().div(127.5).sub(1).to(device)
-
-
-def to_uint8(video: torch.Tensor) -> np.ndarray:
-    """(1, F, 3, H, W) in [-1, 1] -> (F, H, W, 3) uint8."""
-    return ((video[0].clamp(-1, 1) + 1) * 127.5).round().byte().permute(0, 2, 3, 1).cpu().numpy()
 
 
 class VideoPlanner(Planner):
@@ -147,3 +144,17 @@ class OraclePlanner(Planner):
         frames = self.demo[idx].copy()
         frames[0] = frame
         return Plan(frames, None, {})
+
+
+def load_planner(
+    spec: str | None, registry, *, steps: int = 10, frame_interval: int = 2, device: str = "cpu"
+) -> Planner | None:
+    """``None``/``"none"``: no planner; ``"oracle"``: expert goals; else a video run directory's models."""
+    if spec in (None, "", "none"):
+        return None
+    if spec == "oracle":
+        return OraclePlanner(frames=17, frame_interval=frame_interval)
+    models = RunDir(spec).load_video_models(registry, device=device)
+    if models.video is None:
+        raise ConfigError(f"{spec}: no trained video model (flow-to-video or sft) to plan with")
+    return VideoPlanner(models.text_encoder, models.video, models.flow, steps=steps, device=device)

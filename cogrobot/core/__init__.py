@@ -1,4 +1,7 @@
-"""The interfaces every plugin implements, and the value types they exchange."""
+"""The interfaces every plugin implements, and the value types they exchange: the bottom layer.
+
+One abstract base per file with shapes in its docstrings; nothing here imports the rest of cogrobot.
+"""
 
 from cogrobot.core.component import Component, ComponentConfig
 from cogrobot.core.embodiment import Embodiment
@@ -9,7 +12,7 @@ from cogrobot.core.goal_policy import GoalPolicy, PolicyBatch
 from cogrobot.core.simulator import Expert, Observation, Simulator
 from cogrobot.core.text_encoder import TextEncoder
 from cogrobot.core.types import ActionLayout, Clip, Episode
-from cogrobot.core.video_generator import VideoBatch, VideoGenerator
+from cogrobot.core.video_generator import LatentVideoGenerator, VideoBatch, VideoGenerator
 
 #: kind name -> interface, in pipeline order.
 INTERFACES = {
@@ -32,6 +35,7 @@ __all__ = [
     "FlowConditioner",
     "FlowEstimator",
     "GoalPolicy",
+    "LatentVideoGenerator",
     "Observation",
     "PluginError",
     "PolicyBatch",

@@ -25,3 +25,13 @@ def choices(names) -> str:
     """Format a list of valid names for an error message."""
     names = sorted(names)
     return ", ".join(names) if names else "(none)"
+
+
+def require(module: str, who: str, extra: str):
+    """``import module`` for ``who`` (e.g. "embodiment 'aloha'"), or a PluginError saying how to install it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise PluginError(f"{who} needs {module} (pip install 'cogrobot[{extra}]'): {exc}") from None

@@ -11,6 +11,7 @@ The generator asks its conditioner two things at every denoising step:
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -23,6 +24,14 @@ class FlowConditioner(Component, nn.Module, ABC):
 
     kind = "conditioner"
     _interface = True
+    #: False for ``none``: the generator then never computes a flow latent. A class attribute, so a run
+    #: knows whether it trains text-to-flow and flow-to-video (or the SFT baseline) without building one.
+    uses_flow: ClassVar[bool] = True
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        if not isinstance(cls.uses_flow, bool):
+            raise TypeError(f"{cls.__module__}.{cls.__qualname__}: 'uses_flow' must be a class attribute True/False")
 
     def __init__(self, config=None, *, latent_channels: int = 4, context_dim: int = 64):
         nn.Module.__init__(self)
@@ -32,11 +41,6 @@ class FlowConditioner(Component, nn.Module, ABC):
 
     def init_args(self) -> dict:
         return {"latent_channels": self.latent_channels, "context_dim": self.context_dim}
-
-    @property
-    def uses_flow(self) -> bool:
-        """False for ``none``: the generator then never computes a flow latent."""
-        return True
 
     @property
     @abstractmethod

@@ -2,13 +2,16 @@
 
 Pixel tensors are (B, F, 3, H, W) float in [-1, 1] with F = 17 frames by default; the first frame
 is the observation the prediction starts from. Text arrives as token embeddings (B, L, D) with a
-(B, L) bool mask. The generator owns its (frozen) autoencoder and its :class:`FlowConditioner`.
+(B, L) bool mask. The generator owns its :class:`FlowConditioner`; a :class:`LatentVideoGenerator`
+also owns the video autoencoder it diffuses in, and declares what training needs of it.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -79,3 +82,69 @@ class VideoGenerator(Component, nn.Module, ABC):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """(B, 3, H, W), (B, L, D), (B, L), optional (B, F, 3, H, W) -> (B, F, 3, H, W) in [-1, 1]."""
+
+
+class LatentVideoGenerator(VideoGenerator):
+    """A generator that diffuses in the latent space of its own video autoencoder (frozen while it trains).
+
+    What the trainings need of the autoencoder, and all they may touch:
+
+    - ``autoencoder_trainable``: trained once per dataset by ``cogrobot train autoencoder`` (dit-small), or
+      pretrained and never trained here (cogvideox); :meth:`autoencoder_pretrained` also says whether a
+      config already points at trained weights, :meth:`autoencoder_config` which fields it is built from.
+    - ``autoencoder``: the module, with ``loss(video) -> scalar`` on (B, F, 3, H, W) clips in [-1, 1], which
+      the autoencoder training optimises; :meth:`load_autoencoder` puts trained weights into it.
+    - :meth:`freeze_autoencoder` / ``autoencoder_frozen``: a frozen autoencoder gets no gradients and stays
+      in eval mode, so its latents can be computed once ahead of training (:meth:`encode`, keyed by
+      ``condition_tag``).
+    """
+
+    _interface = True
+    autoencoder_trainable: ClassVar[bool] = True
+    autoencoder: nn.Module
+
+    @classmethod
+    def autoencoder_pretrained(cls, config: ComponentConfig) -> bool:
+        """Whether ``config`` comes with trained autoencoder weights (then nothing trains or loads one)."""
+        return not cls.autoencoder_trainable
+
+    @classmethod
+    def autoencoder_config(cls, config: ComponentConfig) -> dict:
+        """The part of ``config`` the autoencoder is built from: a change elsewhere reuses a trained one."""
+        return config.model_dump(mode="json")
+
+    @abstractmethod
+    def encode(self, video: torch.Tensor) -> torch.Tensor:
+        """(B, F, 3, H, W) in [-1, 1] -> (B, C, F', h, w) scaled latent, without gradients to the autoencoder."""
+
+    @abstractmethod
+    def decode(self, latent: torch.Tensor) -> torch.Tensor:
+        """(B, C, F', h, w) -> (B, F, 3, H, W)."""
+
+    @abstractmethod
+    def load_autoencoder(self, path: str | Path) -> None:
+        """Load trained autoencoder weights (a file written by the autoencoder training) and freeze them."""
+
+    @property
+    def condition_tag(self) -> str:
+        """Besides the autoencoder's weights, what shapes the first-frame condition ("" for the latent alone).
+
+        Cached latents are keyed by it: a subclass that adds to the condition says so here.
+        """
+        return ""
+
+    @property
+    def autoencoder_frozen(self) -> bool:
+        return getattr(self, "_autoencoder_frozen", True)
+
+    def freeze_autoencoder(self, frozen: bool = True) -> None:
+        """Freeze (default) or unfreeze the autoencoder; frozen, it stays in eval mode under ``.train()``."""
+        self._autoencoder_frozen = frozen
+        self.autoencoder.requires_grad_(not frozen)
+        self.autoencoder.train(not frozen and self.training)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.autoencoder_frozen:
+            self.autoencoder.eval()
+        return self

@@ -29,6 +29,11 @@ def to_unit(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.array(x)).movedim(-1, -3).float().div_(127.5).sub_(1.0)
 
 
+def to_uint8(video: torch.Tensor) -> np.ndarray:
+    """(1, F, 3, H, W) in [-1, 1] -> (F, H, W, 3) uint8: the inverse of :func:`to_unit` for one clip."""
+    return ((video[0].clamp(-1, 1) + 1) * 127.5).round().byte().permute(0, 2, 3, 1).cpu().numpy()
+
+
 class PreparedDataset(Dataset):
     """Clips of one split of a prepared dataset, read from memory-mapped arrays (opened lazily per worker)."""
 

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from cogrobot.core.errors import DataError
 from cogrobot.data.store import open_split, read_manifest
-from cogrobot.eval.animate import tile_images
+from cogrobot.media import ANIMATION_SUFFIXES, IMAGE_SUFFIXES, checked_path, tile_images, write_animation, write_image
 
 
 def _pick(n_total: int, n: int, seed: int) -> np.ndarray:
@@ -24,8 +22,7 @@ def preview_dataset(
     Grid: one row pair per clip, ``columns`` evenly spaced frames, RGB row above its flow-video row.
     Animation: every clip's RGB above its flow video, side by side, playing the 17 frames.
     """
-    import imageio.v3 as iio
-
+    out = checked_path(out, IMAGE_SUFFIXES + ANIMATION_SUFFIXES)
     read_manifest(root)
     a = open_split(root, split)
     n = len(a["start"])
@@ -40,25 +37,9 @@ def preview_dataset(
     grid = tile_images([row for pair in pairs for row in pair], scale=scale)
     anim = [tile_images([list(frames[:, t]), list(flows[:, t])], scale=scale) for t in range(f)]
     anim = np.stack(anim)
-    out = Path(out)
     suffix = out.suffix.lower()
-    if suffix not in (".png", ".gif", ".mp4"):
-        raise DataError(f"--out {out}: give a .png, .gif or .mp4 file")
     grid_path = out if suffix == ".png" else out.with_suffix(".png")
     anim_path = out if suffix in (".gif", ".mp4") else out.with_suffix(".gif")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(grid_path, grid)
-    if anim_path.suffix == ".gif":
-        iio.imwrite(anim_path, anim, duration=1000 / fps, loop=0)
-    else:
-        import imageio_ffmpeg
-
-        h, w = anim.shape[1:3]
-        writer = imageio_ffmpeg.write_frames(
-            str(anim_path), (w, h), fps=fps, macro_block_size=1, ffmpeg_log_level="error"
-        )
-        writer.send(None)
-        for fr in anim:
-            writer.send(np.ascontiguousarray(fr))
-        writer.close()
+    write_image(grid_path, grid)
+    write_animation(anim_path, anim, fps=fps)
     return {"grid": str(grid_path), "animation": str(anim_path), "clips": idx.tolist(), "split": split}

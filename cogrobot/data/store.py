@@ -57,6 +57,10 @@ class FlowNormalizer:
     def to_dict(self) -> dict:
         return {"mode": self.mode, "max_mag": self.max_mag, "gamma": self.gamma}
 
+    @classmethod
+    def from_dict(cls, data: dict) -> FlowNormalizer:
+        return cls(data["mode"], float(data["max_mag"]), float(data["gamma"]))
+
 
 def read_manifest(root: str | Path) -> dict:
     """The manifest of a prepared dataset; a one-line DataError when it is missing or not ours."""
@@ -70,8 +74,7 @@ def read_manifest(root: str | Path) -> dict:
 
 def load_normalizer(root: str | Path) -> FlowNormalizer:
     """The flow normaliser a prepared dataset was written with, to decode generated flow videos to pixels."""
-    n = read_manifest(root)["normalizer"]
-    return FlowNormalizer(n["mode"], float(n["max_mag"]), float(n["gamma"]))
+    return FlowNormalizer.from_dict(read_manifest(root)["normalizer"])
 
 
 def open_split(root: str | Path, split: str, mmap: bool = True) -> dict[str, np.ndarray]:

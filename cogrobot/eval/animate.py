@@ -7,7 +7,6 @@ the first panel's height (nearest neighbour) and a shorter panel holds its last 
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,24 +77,3 @@ def side_by_side(panels: list[object]) -> np.ndarray:
         cols.append(v)
         cols.append(np.full((n, h, GAP, 3), GAP_COLOUR, np.uint8))
     return np.concatenate(cols[:-1], axis=2)
-
-
-def tile_images(rows: list[list[np.ndarray]], pad: int = 2, scale: int = 1) -> np.ndarray:
-    """Rows of equal-size (H, W, 3) uint8 images -> one image, ``pad`` white pixels apart, enlarged ``scale`` times."""
-    h, w = rows[0][0].shape[:2]
-    out = np.full((len(rows) * (h + pad) + pad, max(len(r) for r in rows) * (w + pad) + pad, 3), 255, np.uint8)
-    for r, row in enumerate(rows):
-        for c, im in enumerate(row):
-            y, x = pad + r * (h + pad), pad + c * (w + pad)
-            out[y : y + h, x : x + w] = im
-    return out.repeat(scale, 0).repeat(scale, 1) if scale > 1 else out
-
-
-def gif_bytes(frames: np.ndarray, fps: float = 8.0) -> bytes:
-    """(F, H, W, 3) uint8 -> an endlessly looping animated GIF."""
-    from PIL import Image
-
-    images = [Image.fromarray(f) for f in frames]
-    buf = io.BytesIO()
-    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
-    return buf.getvalue()

@@ -256,9 +256,8 @@ def markdown_table(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_metrics(run_dir: str | Path, result: dict[str, Any]) -> Path:
-    """Write ``metrics.json`` and ``metrics.md`` into ``run_dir`` (atomically); returns the JSON path."""
-    run_dir = Path(run_dir)
-    write_json(run_dir / "metrics.json", result)
-    write_text(run_dir / "metrics.md", markdown_table(result))
-    return run_dir / "metrics.json"
+def write_metrics(result: dict[str, Any], json_path: str | Path, table_path: str | Path) -> Path:
+    """Write ``result`` as JSON and its markdown table (each atomically); returns the JSON path."""
+    write_json(json_path, result)
+    write_text(table_path, markdown_table(result))
+    return Path(json_path)

@@ -19,9 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cogrobot.eval.animate import Animation, gif_bytes, side_by_side
+from cogrobot.eval.animate import Animation, side_by_side
 from cogrobot.eval.evaluate import PER_CLIP, table_rows
 from cogrobot.io import write_text
+from cogrobot.media import gif_bytes
 
 SAMPLE_LABELS = ("ground truth", "ground-truth flow", "generated flow", "predicted video")
 
@@ -160,7 +161,7 @@ img.anim{image-rendering:pixelated;width:auto;height:192px}figure{margin:1em 0}
 
 
 def write_report(
-    run_dir: str | Path,
+    path: str | Path,
     config_yaml: str,
     logs,
     metrics: dict[str, Any] | None,
@@ -168,14 +169,14 @@ def write_report(
     rollouts: Sequence[Animation] | None = None,
     title: str | None = None,
 ) -> Path:
-    """Write ``run_dir/report.html`` (atomically) and return its path.
+    """Write the report page to ``path`` (atomically) and return it.
 
     ``logs``: see :func:`read_logs`; ``metrics``: the dict from :mod:`cogrobot.eval.evaluate` (or None);
     ``samples``: validation clips; ``rollouts``: policy rollouts (e.g. panels "predicted plan",
     "executed"), or None to leave the section out.
     """
-    run_dir = Path(run_dir)
-    title = title or f"cogrobot run: {run_dir.resolve().name}"
+    path = Path(path)
+    title = title or f"cogrobot run: {path.parent.resolve().name}"
     curves, bad = read_logs(logs)
     if curves:
         loss = _img(loss_plot_png(curves), "image/png", "loss curves", "plot")
@@ -198,6 +199,5 @@ def write_report(
         f"<style>{CSS}</style></head><body><h1>{html.escape(title)}</h1>"
         f'<p class="small">Written {stamp}.</p>{body}</body></html>\n'
     )
-    out = run_dir / "report.html"
-    write_text(out, page)
-    return out
+    write_text(path, page)
+    return path

@@ -263,6 +263,11 @@ class CogVideoX(LatentDiffusionGenerator):
             z = (latent / self.vae.config.scaling_factor).to(self.vae.dtype)
             return self.vae.decode(z).sample.transpose(1, 2).float()  # (B, F, 3, H, W)
 
+    def load_autoencoder(self, path) -> None:
+        raise ConfigError(
+            f"generator 'cogvideox' comes with its pretrained VAE (field 'model_dir'); it does not load {path}"
+        )
+
     def _context(self, text: torch.Tensor, text_mask: torch.Tensor, tokens: torch.Tensor | None) -> torch.Tensor:
         """(B, L, Dt), (B, L), (B, N, D) -> (B, max_text_seq_length, D): projected text, then tokens, then padding."""
         n_tok = 0 if tokens is None else tokens.shape[1]

@@ -30,6 +30,7 @@ class DitSmall(LatentDiffusionGenerator):
 
     name = "dit-small"
     test_params = {"size": "tiny", "frames": 5, "height": 16, "width": 16}
+    denoiser_fields = ("hidden_size", "depth", "heads", "mlp_ratio", "patch_size", "first_frame_pixels")
 
     class Config(DiffusionConfig):
         size: Literal["tiny", "small", "medium", "base"] = Field(
@@ -103,6 +104,10 @@ class DitSmall(LatentDiffusionGenerator):
         self.freeze_autoencoder()
         if cfg.autoencoder_path:
             self.load_autoencoder(cfg.autoencoder_path)
+
+    @classmethod
+    def autoencoder_pretrained(cls, config) -> bool:
+        return bool(cls.parse_config(config).autoencoder_path)
 
     @classmethod
     def conditioner_dims(cls, config) -> tuple[int, int]:

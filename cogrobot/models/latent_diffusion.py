@@ -17,14 +17,14 @@ Denoiser input is therefore (B, C + added + 1 + C, F', h, w); its output (B, C, 
 from __future__ import annotations
 
 from abc import abstractmethod
-from typing import Literal
+from typing import ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
 from pydantic import Field, model_validator
 from torch import nn
 
-from cogrobot.core import ComponentConfig, VideoBatch, VideoGenerator
+from cogrobot.core import ComponentConfig, LatentVideoGenerator, VideoBatch
 
 
 class DiffusionConfig(ComponentConfig):
@@ -70,26 +70,24 @@ def _rescale_zero_terminal_snr(alphas_cumprod: torch.Tensor) -> torch.Tensor:
     return s.pow(2)
 
 
-class LatentDiffusionGenerator(VideoGenerator):
+class LatentDiffusionGenerator(LatentVideoGenerator):
     """Base of the generators: subclasses set ``self.autoencoder`` and implement the abstract hooks."""
 
     _interface = True
-    #: False where the autoencoder comes pretrained (cogvideox): ``cogrobot train autoencoder`` refuses then.
-    autoencoder_trainable: bool = True
+    #: Config fields of a subclass that shape only the denoiser (not the autoencoder).
+    denoiser_fields: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def autoencoder_config(cls, config) -> dict:
+        """The config without the diffusion fields and the denoiser-only ones (a trained autoencoder is reused)."""
+        skip = set(DiffusionConfig.model_fields) | set(cls.denoiser_fields)
+        return {k: v for k, v in cls.parse_config(config).model_dump(mode="json").items() if k not in skip}
 
     def __init__(self, config=None, *, conditioner=None, text_dim: int = 384):
         super().__init__(config, conditioner=conditioner, text_dim=text_dim)
         self._build_schedule()
 
     # ------------------------------------------------------------------ what a subclass provides
-    @abstractmethod
-    def encode(self, video: torch.Tensor) -> torch.Tensor:
-        """(B, F, 3, H, W) in [-1, 1] -> (B, C, F', h, w) scaled latent, without gradients to the autoencoder."""
-
-    @abstractmethod
-    def decode(self, latent: torch.Tensor) -> torch.Tensor:
-        """(B, C, F', h, w) -> (B, F, 3, H, W)."""
-
     @abstractmethod
     def denoise(
         self, x: torch.Tensor, t: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor, tokens: torch.Tensor | None
@@ -102,31 +100,11 @@ class LatentDiffusionGenerator(VideoGenerator):
         """(C, F', h, w) of one clip's latent."""
 
     @property
-    def condition_tag(self) -> str:
-        """Besides the autoencoder's weights, what shapes :meth:`first_frame_condition` ("" for the InP part alone).
-
-        The latent cache keys its first-frame latents by it; a subclass that adds to the condition says so here.
-        """
-        return ""
-
-    @property
     def first_frame_mask_value(self) -> float:
         """Value of the mask channel on the known latent frame (CogVideoX-Fun uses the VAE scaling factor)."""
         return 1.0
 
-    # ------------------------------------------------------------------ autoencoder handling
-    def freeze_autoencoder(self, frozen: bool = True) -> None:
-        """Freeze (default) or unfreeze the autoencoder; frozen, it stays in eval mode under ``.train()``."""
-        self._ae_frozen = frozen
-        self.autoencoder.requires_grad_(not frozen)
-        self.autoencoder.train(not frozen and self.training)
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        if getattr(self, "_ae_frozen", True):
-            self.autoencoder.eval()
-        return self
-
+    # ------------------------------------------------------------------ training
     def trainable_parameters(self) -> list[nn.Parameter]:
         """Parameters a diffusion training step updates (everything but the frozen autoencoder)."""
         return [p for p in self.parameters() if p.requires_grad]

@@ -27,13 +27,10 @@ class NoConditioner(FlowConditioner):
     """No flow: the generator predicts from first frame and text alone (the SFT baseline)."""
 
     name = "none"
+    uses_flow = False
 
     class Config(ComponentConfig):
         pass
-
-    @property
-    def uses_flow(self) -> bool:
-        return False
 
     @property
     def added_channels(self) -> int:

@@ -11,18 +11,25 @@ that frame is configuration (``left_base`` / ``right_base``).
 from __future__ import annotations
 
 import math
-from functools import cached_property
 from importlib import resources
 from typing import Literal
 
-import numpy as np
 from pydantic import Field
 
-from cogrobot.core import ComponentConfig, Embodiment
+from cogrobot.core import ComponentConfig
 from cogrobot.core.errors import ConfigError
-from cogrobot.core.types import ActionLayout
 from cogrobot.hookspecs import hookimpl
-from cogrobot.kinematics import ArmPair, IKSettings, KinematicChain, MDHJoint, Placement, mdh_to_urdf, pose_from_xyz_rpy
+from cogrobot.kinematics import (
+    SIDES,
+    ArmPair,
+    IKSettings,
+    KinematicChain,
+    MDHJoint,
+    Placement,
+    TwoArmEmbodiment,
+    mdh_to_urdf,
+    pose_from_xyz_rpy,
+)
 
 #: Realman "RM75系列参数及D-H模型" (develop.realman-robotics.com/robot/robotParameter/RM75OntologyParameters):
 #: (a_{i-1} mm, alpha_{i-1} deg, d_i mm, offset deg), joint range deg (symmetric), max speed deg/s.
@@ -58,10 +65,11 @@ def urdf_path(variant: str):
     return resources.files("cogrobot") / "assets" / "realman" / f"rm75_{variant}.urdf"
 
 
-class RealmanEmbodiment(Embodiment):
+class RealmanEmbodiment(TwoArmEmbodiment):
     """Two Realman RM75 arms (7 joints each) and two grippers, kinematics from the published MDH table."""
 
     name = "realman"
+    arm_joints = tuple(f"joint{i}" for i in range(1, ARM_DOF + 1))
 
     class Config(ComponentConfig):
         variant: Literal["b", "6f"] = Field(
@@ -95,38 +103,10 @@ class RealmanEmbodiment(Embodiment):
         c = self.config
         settings = IKSettings(c.pos_tolerance, c.rot_tolerance, c.ik_retries, c.ik_iterations)
         tool = pose_from_xyz_rpy((0.0, 0.0, c.tool_offset), (0.0, 0.0, 0.0))
-        chains = {
-            arm: KinematicChain.from_urdf(text, f"link{ARM_DOF}", "base_link", settings) for arm in ("left", "right")
-        }
+        chains = {arm: KinematicChain.from_urdf(text, f"link{ARM_DOF}", "base_link", settings) for arm in SIDES}
         self.arms = ArmPair(
             chains, {"left": c.left_base.matrix(), "right": c.right_base.matrix()}, {"left": tool, "right": tool}
         )
-
-    @property
-    def layout(self) -> ActionLayout:
-        return ActionLayout(left_arm=ARM_DOF, right_arm=ARM_DOF)
-
-    @cached_property
-    def _names(self) -> list[str]:
-        arm = [f"joint{i}" for i in range(1, ARM_DOF + 1)]
-        return [f"left_{j}" for j in arm] + ["left_gripper"] + [f"right_{j}" for j in arm] + ["right_gripper"]
-
-    @property
-    def joint_names(self) -> list[str]:
-        return list(self._names)
-
-    def limits(self) -> tuple[np.ndarray, np.ndarray]:
-        lo_l, hi_l = self.arms.chain("left").limits()
-        lo_r, hi_r = self.arms.chain("right").limits()
-        lo = self.layout.join(lo_l, [0.0], lo_r, [0.0])
-        hi = self.layout.join(hi_l, [1.0], hi_r, [1.0])
-        return lo, hi
-
-    def fk(self, arm, q):
-        return self.arms.fk(arm, q)
-
-    def ik(self, arm, target, seed):
-        return self.arms.ik(arm, target, seed)
 
 
 @hookimpl

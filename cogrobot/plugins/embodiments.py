@@ -18,64 +18,19 @@ Grippers: 0 = closed, 1 = open.
 from __future__ import annotations
 
 import math
-from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 from pydantic import Field
 
-from cogrobot.core import ComponentConfig, Embodiment
-from cogrobot.core.errors import PluginError
-from cogrobot.core.types import ActionLayout
+from cogrobot.core import ComponentConfig
+from cogrobot.core.errors import require
 from cogrobot.hookspecs import hookimpl
-from cogrobot.kinematics import ArmPair, IKSettings, KinematicChain, Placement, pose_from_xyz_rpy
-
-SIDES = ("left", "right")
-
-
-class IKConfig(ComponentConfig):
-    """Settings of the batched pytorch-kinematics IK."""
-
-    pos_tolerance: float = Field(1e-3, gt=0, description="IK position tolerance, metres.")
-    rot_tolerance: float = Field(1e-2, gt=0, description="IK rotation tolerance, radians.")
-    retries: int = Field(10, ge=1, description="IK attempts per target: the seed plus random configurations.")
-    iterations: int = Field(60, ge=1, description="Maximum damped-least-squares iterations per IK solve.")
-
-    def settings(self) -> IKSettings:
-        return IKSettings(self.pos_tolerance, self.rot_tolerance, self.retries, self.iterations)
+from cogrobot.kinematics import SIDES, ArmPair, IKConfig, KinematicChain, Placement, TwoArmEmbodiment, pose_from_xyz_rpy
+from cogrobot.sim.aloha_scene import model_path
 
 
-class _TwoArms(Embodiment):
-    """Shared parts: ``self.arms`` is an :class:`~cogrobot.kinematics.ArmPair`, ``arm_joints`` names per arm."""
-
-    _interface = True
-    arm_joints: tuple[str, ...] = ()
-
-    @property
-    def layout(self) -> ActionLayout:
-        return ActionLayout(left_arm=len(self.arm_joints), right_arm=len(self.arm_joints))
-
-    @cached_property
-    def _names(self) -> list[str]:
-        return [f"{s}_{j}" for s in SIDES for j in (*self.arm_joints, "gripper")]
-
-    @property
-    def joint_names(self) -> list[str]:
-        return list(self._names)
-
-    def limits(self) -> tuple[np.ndarray, np.ndarray]:
-        lo_l, hi_l = self.arms.chain("left").limits()
-        lo_r, hi_r = self.arms.chain("right").limits()
-        return self.layout.join(lo_l, [0.0], lo_r, [0.0]), self.layout.join(hi_l, [1.0], hi_r, [1.0])
-
-    def fk(self, arm, q):
-        return self.arms.fk(arm, q)
-
-    def ik(self, arm, target, seed):
-        return self.arms.ik(arm, target, seed)
-
-
-class AlohaEmbodiment(_TwoArms):
+class AlohaEmbodiment(TwoArmEmbodiment):
     """ALOHA: two ViperX 300s 6-DoF arms with parallel grippers, kinematics from gym-aloha's MJCF."""
 
     name = "aloha"
@@ -86,14 +41,7 @@ class AlohaEmbodiment(_TwoArms):
 
     def __init__(self, config=None):
         super().__init__(config)
-        try:
-            import mujoco  # noqa: F401
-
-            from cogrobot.plugins.sim_aloha import model_path
-        except ImportError as exc:
-            raise PluginError(
-                f"embodiment 'aloha' needs mujoco and gym-aloha (pip install 'cogrobot[sim]'): {exc}"
-            ) from None
+        require("mujoco", "embodiment 'aloha'", "sim")
         xml, assets = _aloha_mjcf(model_path("transfer-cube"))
         chains = {
             s: KinematicChain.from_mjcf(xml, f"cogrobot_{s}_ee", "", assets, self.config.ik.settings()) for s in SIDES
@@ -106,7 +54,7 @@ def _aloha_mjcf(path: Path) -> tuple[str, dict[str, bytes]]:
     """MJCF text of the ALOHA scene with the grip-point sites, and its mesh files as assets."""
     import mujoco
 
-    from cogrobot.plugins.sim_aloha import EE_OFFSET
+    from cogrobot.sim.aloha_scene import EE_OFFSET
 
     spec = mujoco.MjSpec.from_file(str(path))
     spec.delete(spec.body("box"))  # pytorch-kinematics reads only the arms (it has no free joints)
@@ -120,7 +68,7 @@ def _aloha_mjcf(path: Path) -> tuple[str, dict[str, bytes]]:
 PANDA_TOOL = pose_from_xyz_rpy((0.0, 0.0, 0.2035), (0.0, 0.0, math.atan2(-0.70676, -0.70746)))
 
 
-class PandaPairEmbodiment(_TwoArms):
+class PandaPairEmbodiment(TwoArmEmbodiment):
     """Two Franka Panda arms (7 joints each) and grippers, placed as robosuite's two-arm tasks place them."""
 
     name = "panda-pair"
@@ -139,12 +87,7 @@ class PandaPairEmbodiment(_TwoArms):
 
     def __init__(self, config=None):
         super().__init__(config)
-        try:
-            import robosuite
-        except ImportError as exc:
-            raise PluginError(
-                f"embodiment 'panda-pair' needs robosuite's Panda model (pip install 'cogrobot[sim]'): {exc}"
-            ) from None
+        robosuite = require("robosuite", "embodiment 'panda-pair'", "sim")
         urdf = Path(robosuite.__file__).parent / "models/assets/bullet_data/panda_description/urdf/panda_arm.urdf"
         text = urdf.read_text()
         chains = {

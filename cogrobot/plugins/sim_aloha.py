@@ -22,36 +22,16 @@ import numpy as np
 from pydantic import Field
 
 from cogrobot.core import ActionLayout, ComponentConfig, Observation, Simulator
-from cogrobot.core.errors import PluginError
 from cogrobot.hookspecs import hookimpl
+from cogrobot.sim.aloha_scene import EE_OFFSET, TASKS, model_path
 
-TASKS = {
-    "transfer-cube": (
-        "bimanual_viperx_transfer_cube.xml",
-        "pick up the red cube with the right arm and hand it over to the left arm",
-    ),
-    "insertion": ("bimanual_viperx_insertion.xml", "pick up the peg and the socket and insert the peg into the socket"),
-}
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 START_ARM = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0])
 GRIP_OPEN, GRIP_CLOSE = 0.058, 0.01844  # gym-aloha's PUPPET_GRIPPER_POSITION_OPEN / _CLOSE
-EE_OFFSET = 0.13  # grip point on the gripper link's x axis, between the finger pads (m)
 PHYSICS_PER_STEP = 10
 START_FINGER = 0.02239
 START_GRIP = (START_FINGER - GRIP_CLOSE) / (GRIP_OPEN - GRIP_CLOSE)
 SETTLE_STEPS = 50  # physics steps after a reset so the objects rest on the table before the first frame
-
-
-def model_path(task: str):
-    try:
-        import gym_aloha
-    except ImportError as exc:
-        raise PluginError(
-            f"simulator 'aloha' needs the gym-aloha assets (pip install 'cogrobot[sim]'): {exc}"
-        ) from None
-    from pathlib import Path
-
-    return Path(gym_aloha.__file__).parent / "assets" / TASKS[task][0]
 
 
 #: A closer third-person camera than the scene's own "angle": in front of the table, 35 deg down,

@@ -3,6 +3,6 @@
 - :mod:`cogrobot.policy.model`: ``goal-diffusion`` and ``diffusion-policy`` (GoalPolicy plugins).
 - :mod:`cogrobot.policy.unet`, :mod:`~cogrobot.policy.encoders`, :mod:`~cogrobot.policy.normalize`: their parts.
 - :mod:`cogrobot.policy.data`: samples (history, goal, action chunk) drawn from episodes.
-- :mod:`cogrobot.policy.train` (+ :mod:`~cogrobot.policy.cli`): ``cogrobot train policy`` via the generic Trainer.
+- :mod:`cogrobot.policy.train`: ``cogrobot train policy`` via the generic Trainer (:mod:`cogrobot.train`).
 - :mod:`cogrobot.policy.control`: receding-horizon execution of action chunks.
 """

@@ -18,30 +18,12 @@ from typing import Any
 
 import torch
 
-from cogrobot.config import RunConfig, resolve
-from cogrobot.core.errors import ConfigError, DataError
-from cogrobot.io import write_json, write_text
+from cogrobot.assembler import Assembler
+from cogrobot.core.errors import DataError
+from cogrobot.io import write_json
+from cogrobot.rundir import RunDir, load_policy
 
 TASK = "policy"
-
-
-def model_dir(run_dir: str | Path) -> Path:
-    """Where ``cogrobot train policy`` leaves the trained policy of ``run_dir`` (EMA weights + config.json)."""
-    return Path(run_dir) / "train" / TASK / "model"
-
-
-def load_trained_policy(run_dir: str | Path, map_location: str = "cpu"):
-    """The policy trained in ``run_dir`` (a run directory or a model folder), normalisers included, in eval mode."""
-    from cogrobot import checkpoint
-
-    path = Path(run_dir)
-    path = path if (path / "config.json").is_file() else model_dir(path)
-    if not (path / "config.json").is_file():
-        raise DataError(f"{run_dir}: no trained policy (expected {path}); run 'cogrobot train policy' first")
-    policy = checkpoint.load(path, map_location=map_location)
-    if policy.kind != "policy":
-        raise DataError(f"{path}: holds a {policy.kind} '{policy.name}', not a policy")
-    return policy.eval()
 
 
 @torch.no_grad()
@@ -71,35 +53,22 @@ def open_loop_error(policy, dataset, samples: int = 32, seed: int = 0, batch: in
     return total / count
 
 
-def build_policy(config: RunConfig, action_dim: int, state_dim: int, registry):
-    """The run's policy, seeded with ``config.seed``, for actions of ``action_dim`` and states of ``state_dim``."""
-    if config.policy is None:
-        raise ConfigError("the run config has no policy; set one, e.g. --policy goal-diffusion")
-    cls = registry.get("policy", config.policy.type)
-    torch.manual_seed(config.seed)
-    return cls(cls.parse_config(config.policy.params), action_dim=action_dim, state_dim=state_dim)
-
-
-def build_policy_task(config: RunConfig, episodes: str | Path, registry=None):
+def build_policy_task(assembler: Assembler, episodes: str | Path):
     """A :class:`~cogrobot.train.loop.TrainTask` for the run's policy on the episode files under ``episodes``."""
+    from cogrobot.core.errors import ConfigError
     from cogrobot.data.episodes import list_episodes, read_episode
     from cogrobot.policy.data import PolicyLoaderFactory, dataset_for
-    from cogrobot.registry import get_registry
     from cogrobot.train.loop import TrainTask
 
-    registry = registry or get_registry()
+    config = assembler.config
     paths = list_episodes(episodes)
     if not paths:
         raise DataError(f"{episodes}: no episode files (*.hdf5, *.h5)")
     first = read_episode(paths[0], config.data.camera)
-    policy = build_policy(config, first.action.shape[1], first.qpos.shape[1], registry)
-    if config.embodiment is not None:
-        dim = registry.build("embodiment", config.embodiment.type, config.embodiment.params).layout.dim
-        if dim != policy.action_dim:
-            raise DataError(
-                f"{paths[0]}: actions have {policy.action_dim} values but embodiment "
-                f"'{config.embodiment.type}' has {dim}"
-            )
+    try:
+        policy = assembler.policy(first.action.shape[1], first.qpos.shape[1])
+    except ConfigError as exc:  # a size mismatch is a property of this file
+        raise DataError(f"{paths[0]}: {exc}") from None
     dataset = dataset_for(policy, paths=paths, camera=config.data.camera, seed=config.seed)
     policy.set_normalizer(dataset.stats())
     tcfg = config.train.for_task(TASK)
@@ -108,32 +77,27 @@ def build_policy_task(config: RunConfig, episodes: str | Path, registry=None):
 
 
 def train_policy(
-    config: RunConfig,
-    run_dir: str | Path,
+    assembler: Assembler,
+    run: RunDir,
     episodes: str | Path,
     *,
     resume: bool = False,
     init_from: str | Path | None = None,
-    registry=None,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Train the run's policy into ``<run_dir>/train/policy``; returns the Trainer's summary."""
-    from cogrobot.registry import get_registry
+    """Train the run's policy into ``run``'s ``train/policy``; returns the Trainer's summary."""
     from cogrobot.train.loop import Trainer
-    from cogrobot.train.tasks import check_resume, task_dir
+    from cogrobot.train.tasks import check_resume
 
-    registry = registry or get_registry()
-    config = resolve(config, registry)
-    out = task_dir(run_dir, TASK)
+    config = assembler.config
+    out = run.training(TASK)
     tcfg = config.train.for_task(TASK)
     check_resume(out, tcfg, resume)
-    task, dataset, paths = build_policy_task(config, episodes, registry)
+    task, dataset, paths = build_policy_task(assembler, episodes)
     trainer = Trainer(task, tcfg, out, seed=config.seed, resume=resume, init_from=init_from, log=log)
     if trainer.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        write_text(out / "run.yaml", config.to_yaml())
-        write_json(
-            out / "data.json",
+        out.record(
+            config,
             {
                 "episodes": str(Path(episodes).resolve()),
                 "files": len(paths),
@@ -149,11 +113,11 @@ def train_policy(
     )
     summary = trainer.fit()
     if trainer.is_main:
-        final = load_trained_policy(out / "model")  # the exported (EMA) weights, as eval will use them
+        final = load_policy(out.model, assembler.registry)  # the exported (EMA) weights, as eval will use them
         summary["open_loop_mse"] = open_loop_error(final, dataset, seed=config.seed)
         log(
             f"[{TASK}] open-loop MSE of sampled chunks (normalised, 32 training samples): "
             f"{summary['open_loop_mse']:.4f}"
         )
-        write_json(out / "open_loop.json", {"open_loop_mse": summary["open_loop_mse"], "samples": 32})
+        write_json(out.open_loop_file, {"open_loop_mse": summary["open_loop_mse"], "samples": 32})
     return summary

@@ -1,4 +1,4 @@
-"""Simulation support shared by the simulator plugins: MuJoCo IK, waypoint experts, demo runs, media.
+"""Simulation support shared by the simulator plugins: MuJoCo IK, waypoint experts, demo runs, scene facts.
 
 The plugins themselves live in ``cogrobot/plugins/sim_robosuite.py`` and ``sim_aloha.py``; this
 package holds what they share, and imports nothing heavy at import time.

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 
 from cogrobot import checkpoint
+from cogrobot.assembler import build_generator, build_policy
+from cogrobot.config import ComponentSpec
 from cogrobot.core import INTERFACES, Component, Observation, PolicyBatch, VideoBatch
 from cogrobot.registry import Registry, get_registry
 
@@ -29,26 +31,27 @@ def contract_cases(registry: Registry | None = None, kinds=None) -> list[tuple[s
     return [(k, n) for k in (kinds or INTERFACES) for n in registry.names(k)]
 
 
-def build_for_test(kind: str, name: str, registry: Registry | None = None, seed: int = 0, **deps: Any) -> Component:
-    """Build ``name`` from its ``test_params`` with the small dependencies above, seeded."""
+def build_for_test(
+    kind: str, name: str, registry: Registry | None = None, seed: int = 0, conditioner: str = "none", **deps: Any
+) -> Component:
+    """Build ``name`` from its ``test_params`` with the small dependencies above, seeded.
+
+    A generator is wired by the assembler as in a run, with ``conditioner`` (from its own test_params)
+    sized for it; a policy gets the small action and state sizes.
+    """
     registry = registry or get_registry()
     cls = registry.get(kind, name)
     torch.manual_seed(seed)
     np.random.seed(seed)
+    spec = ComponentSpec(type=name, params=dict(cls.test_params))
+    if kind == "generator":
+        cond = ComponentSpec(type=conditioner, params=dict(registry.get("conditioner", conditioner).test_params))
+        return build_generator(registry, spec, cond, deps.get("text_dim", TEXT_DIM))
+    if kind == "policy":
+        return build_policy(registry, spec, deps.get("action_dim", STATE_DIM), deps.get("state_dim", STATE_DIM))
     if kind == "conditioner":
         deps = {"latent_channels": LATENT_CHANNELS, "context_dim": CONTEXT_DIM, **deps}
-    elif kind == "policy":
-        deps = {"action_dim": STATE_DIM, "state_dim": STATE_DIM, **deps}
-    elif kind == "generator":
-        cfg = cls.parse_config(cls.test_params)
-        if "conditioner" not in deps:
-            latent_channels, context_dim = cls.conditioner_dims(cfg)
-            deps["conditioner"] = registry.build(
-                "conditioner", "none", latent_channels=latent_channels, context_dim=context_dim
-            )
-        deps = {"text_dim": TEXT_DIM, **deps}
-        return cls(cfg, **deps)
-    return cls(cls.parse_config(cls.test_params), **deps)
+    return registry.build(kind, name, spec.params, **deps)
 
 
 def _assert_close(a, b, what: str, atol: float = 1e-5) -> None:
@@ -147,15 +150,7 @@ def _generator_inputs(gen, b: int = 1):
 
 
 def check_generator(name: str, registry: Registry, conditioner: str = "none") -> None:
-    cls = registry.get("generator", name)
-    lc, cd = cls.conditioner_dims(cls.parse_config(cls.test_params))
-    make = lambda seed=0: build_for_test(  # noqa: E731
-        "generator",
-        name,
-        registry,
-        seed=seed,
-        conditioner=build_for_test("conditioner", conditioner, registry, seed=seed, latent_channels=lc, context_dim=cd),
-    )
+    make = lambda seed=0: build_for_test("generator", name, registry, seed=seed, conditioner=conditioner)  # noqa: E731
     gen = make()
     batch = _generator_inputs(gen, 2)
     loss = gen.loss(batch)

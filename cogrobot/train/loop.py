@@ -10,13 +10,10 @@ and the data position is ``(epoch, step in epoch)``, so a run resumed from a che
 exactly the losses of an uninterrupted one. Under ``torchrun`` each rank takes its slice of the
 global batch, DDP averages the gradients, and rank 0 alone writes logs, checkpoints and the model.
 
-Output folder layout (``out_dir``)::
-
-    log.jsonl                one record per ``log_every`` steps (step, loss, lr, grad_norm, samples_per_s)
-    tb/                      TensorBoard events of the same scalars
-    checkpoints/step-*/      resumable checkpoints (see cogrobot.train.state), newest ``keep_last`` kept
-    model/                   the final weights (EMA when on) + config.json, loadable by cogrobot.checkpoint.load
-    summary.json             what the run did
+It writes into a :class:`~cogrobot.rundir.TrainDir`: ``log.jsonl`` (one record per ``log_every`` steps:
+step, loss, lr, grad_norm, samples_per_s) and TensorBoard events of the same scalars, resumable
+checkpoints (see cogrobot.train.state; the newest ``keep_last`` kept), the final weights (EMA when on)
+with config.json as the model (loadable by cogrobot.checkpoint.load), and ``summary.json``.
 """
 
 from __future__ import annotations
@@ -40,6 +37,7 @@ from torch import nn
 from cogrobot.config.train import TrainConfig
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.io import write_json
+from cogrobot.rundir import TrainDir
 from cogrobot.train import state as ckpt
 
 
@@ -166,20 +164,21 @@ class _LossModule(nn.Module):
 
 # ---------------------------------------------------------------------------------------- trainer
 class Trainer:
-    """Train ``task`` for ``config.steps`` steps, writing into ``out_dir`` (rank 0 only)."""
+    """Train ``task`` for ``config.steps`` steps, writing into the training folder ``out_dir`` (rank 0 only)."""
 
     def __init__(
         self,
         task: TrainTask,
         config: TrainConfig,
-        out_dir: str | Path,
+        out_dir: str | Path | TrainDir,
         *,
         seed: int = 0,
         resume: bool = False,
         init_from: str | Path | None = None,
         log: Callable[[str], None] = print,
     ):
-        self.task, self.config, self.out_dir, self.seed = task, config, Path(out_dir), seed
+        self.dir = out_dir if isinstance(out_dir, TrainDir) else TrainDir(out_dir)
+        self.task, self.config, self.out_dir, self.seed = task, config, self.dir.root, seed
         self.resume, self.init_from = resume, init_from if init_from is not None else config.init_from
         self.log = log
         self.rank, self.world, self.device = init_distributed()
@@ -192,23 +191,24 @@ class Trainer:
 
     # ------------------------------------------------------------------ writing (rank 0)
     def _jsonl(self, record: dict) -> None:
-        with open(self.out_dir / "log.jsonl", "a") as f:
+        with open(self.dir.log_file, "a") as f:
             f.write(json.dumps(record) + "\n")
 
     def _truncate_log(self, step: int) -> None:
         """Drop log records past ``step`` (written after the checkpoint a resume starts from)."""
-        path = self.out_dir / "log.jsonl"
+        path = self.dir.log_file
         if path.is_file():
             keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
             path.write_text("".join(ln + "\n" for ln in keep))
 
     def _export(self, model: nn.Module, ema: EMA | None) -> Path:
-        """Write the final weights (EMA when on) to ``out_dir/model`` atomically (temp folder + rename)."""
-        final, tmp = self.out_dir / "model", self.out_dir / f".model.tmp-{os.getpid()}"
+        """Write the final weights (EMA when on) as the training's model, atomically (temp folder + rename)."""
+        final = self.dir.model
+        tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         ckpt.save_model_weights(model, tmp, state=ema.state_dict(model) if ema else None)
-        old = self.out_dir / f".model.old-{os.getpid()}"
+        old = final.with_name(f".{final.name}.old-{os.getpid()}")
         if final.exists():
             os.replace(final, old)
         os.replace(tmp, final)
@@ -225,7 +225,7 @@ class Trainer:
         opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas))
         sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_lambda(cfg.warmup_steps))
         step, epoch, pos = 0, 0, 0
-        found = ckpt.latest(self.out_dir / "checkpoints") if self.resume else None
+        found = ckpt.latest(self.dir.checkpoints) if self.resume else None
         if found is not None:
             data = ckpt.read_checkpoint(found, self.device)
             model.load_state_dict(data["model"])
@@ -241,7 +241,7 @@ class Trainer:
                 f"tensors loaded"
             )
         elif self.resume:
-            self.log(f"[{task.name}] no checkpoint in {self.out_dir / 'checkpoints'}; starting from step 0")
+            self.log(f"[{task.name}] no checkpoint in {self.dir.checkpoints}; starting from step 0")
         ema = EMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
         if ema is not None and found is not None and data["ema"] is not None:
             ema.load(data["ema"])
@@ -339,7 +339,7 @@ class Trainer:
         }
         if self.is_main:
             summary["model_dir"] = str(self._export(model, ema))
-            write_json(self.out_dir / "summary.json", summary)
+            write_json(self.dir.summary_file, summary)
         if self.world > 1:
             torch.distributed.barrier()
         return summary
@@ -355,7 +355,7 @@ class Trainer:
                 "config": self.config.model_dump(mode="json"),
             }
             ckpt.write_checkpoint(
-                self.out_dir / "checkpoints",
+                self.dir.checkpoints,
                 step,
                 model=model,
                 optimizer=opt,
@@ -373,7 +373,7 @@ class Trainer:
         except ImportError:  # tensorboard is a core dependency, but a trimmed install may lack it
             self.log("tensorboard is not installed (pip install tensorboard); writing log.jsonl only")
             return None
-        return SummaryWriter(str(self.out_dir / "tb"), purge_step=step + 1 if step else None)
+        return SummaryWriter(str(self.dir.tensorboard), purge_step=step + 1 if step else None)
 
     def _progress(self, step: int):
         if not (self.is_main and self.config.progress):

@@ -210,9 +210,11 @@ def load_weights_for_init(path: str | Path, prefer_ema: bool = True) -> dict[str
     ``path`` may be a checkpoint folder, a run's training folder (its latest checkpoint is taken),
     or a saved model folder (``model.safetensors``). EMA weights win when present and ``prefer_ema``.
     """
+    from cogrobot.rundir import TrainDir
+
     path = Path(path)
-    if (path / "checkpoints").is_dir():
-        found = latest(path / "checkpoints")
+    if TrainDir(path).checkpoints.is_dir():
+        found = latest(TrainDir(path).checkpoints)
         path = found if found is not None else path
     if prefer_ema and (path / "ema.safetensors").is_file():
         return load_file(str(path / "ema.safetensors"))

@@ -11,9 +11,9 @@ sft             the RGB clip                                  first frame, text 
 
 The autoencoder is trained once per run/dataset and frozen in the other three (as the paper freezes
 CogVideoX's VAE); a generator whose autoencoder comes pretrained (``cogvideox``) skips that task.
-Each task trains into ``<run_dir>/train/<task>/`` (see :mod:`cogrobot.train.loop`), and also writes
-``data.json`` (the dataset it used and its flow normaliser) and ``run.yaml`` (the resolved run config),
-which ``cogrobot predict`` reads.
+Each task trains into the run directory's ``train/<task>/`` (a :class:`~cogrobot.rundir.TrainDir`),
+with the resolved run config and the dataset it used beside the model, which ``cogrobot predict`` reads.
+The generators come from the run's :class:`~cogrobot.assembler.Assembler`, the one place that wires them.
 
 Text is encoded once per distinct instruction of the dataset (a table indexed by ``instruction_id``).
 """
@@ -28,22 +28,13 @@ from typing import Any
 import torch
 from torch.utils.data import Dataset
 
-from cogrobot.config import RunConfig, resolve
+from cogrobot.assembler import Assembler
 from cogrobot.config.train import TASKS
-from cogrobot.core import VideoBatch
+from cogrobot.core import LatentVideoGenerator, VideoBatch
 from cogrobot.core.errors import ConfigError
-from cogrobot.io import write_json, write_text
+from cogrobot.rundir import RunDir, TrainDir
 from cogrobot.train.data import IndexedLoaderFactory
 from cogrobot.train.loop import Trainer, TrainTask
-
-
-def task_dir(run_dir: str | Path, task: str) -> Path:
-    return Path(run_dir) / "train" / task
-
-
-def autoencoder_weights(run_dir: str | Path) -> Path:
-    """Where ``cogrobot train autoencoder`` leaves the trained autoencoder (loadable by ``load_autoencoder``)."""
-    return task_dir(run_dir, "autoencoder") / "model" / "model.safetensors"
 
 
 # ---------------------------------------------------------------------------------------- batches
@@ -107,78 +98,47 @@ def _stack(items: list[torch.Tensor]) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------- building
-def _conditioner_for(task: str, config: RunConfig) -> tuple[str, dict]:
-    if task == "flow-to-video":
-        spec = config.conditioner
-        if spec is None or spec.type == "none":
-            raise ConfigError(
-                "flow-to-video needs a flow conditioner (conditioner: concat or cross-attention); "
-                "the baseline without flow is 'cogrobot train sft'"
-            )
-        return spec.type, spec.params
-    return "none", {}
+def task_generator(task: str, assembler: Assembler, run: RunDir):
+    """The generator ``task`` trains (from the assembler), with the run's trained autoencoder loaded.
 
-
-def build_generator(task: str, config: RunConfig, registry, text_dim: int, run_dir: str | Path):
-    """The generator ``task`` trains: the run's generator, the task's conditioner, the run's frozen autoencoder."""
-    if config.generator is None:
-        raise ConfigError("the run config has no generator; set one, e.g. --generator dit-small")
-    gen_cls = registry.get("generator", config.generator.type)
-    gen_cfg = gen_cls.parse_config(config.generator.params)
-    latent_channels, context_dim = gen_cls.conditioner_dims(gen_cfg)
-    cond_name, cond_params = _conditioner_for(task, config)
-    conditioner = registry.build(
-        "conditioner", cond_name, cond_params, latent_channels=latent_channels, context_dim=context_dim
-    )
-    torch.manual_seed(config.seed)
-    gen = gen_cls(gen_cfg, conditioner=conditioner, text_dim=text_dim)
-    if (
-        task != "autoencoder"
-        and getattr(gen, "autoencoder_trainable", False)
-        and not getattr(gen_cfg, "autoencoder_path", None)
-    ):
-        weights = autoencoder_weights(run_dir)
+    The autoencoder's weights end up in the generator's own state dict: the saved model is self-contained.
+    """
+    gen = assembler.generator(task)
+    if task != "autoencoder" and assembler.trains_autoencoder:
+        weights = run.autoencoder_weights
         if not weights.is_file():
             raise ConfigError(
-                f"{weights}: no trained autoencoder for generator '{config.generator.type}'; "
+                f"{weights}: no trained autoencoder for generator '{assembler.config.generator.type}'; "
                 "run 'cogrobot train autoencoder' with this run directory first"
             )
-        gen.load_autoencoder(weights)  # weights end up in the generator's own state dict: the model is self-contained
+        gen.load_autoencoder(weights)
     return gen
 
 
-def _text_encoder(config: RunConfig, registry):
-    if config.text_encoder is None:
-        raise ConfigError("the run config has no text_encoder; set one, e.g. --text-encoder minilm")
-    return registry.build("text_encoder", config.text_encoder.type, config.text_encoder.params)
-
-
-def build_task(task: str, config: RunConfig, run_dir: str | Path, data_dir: str | Path, registry=None) -> TrainTask:
+def build_task(task: str, assembler: Assembler, run: RunDir, data_dir: str | Path) -> TrainTask:
     """A :class:`TrainTask` for ``task`` on the ``train`` split of the prepared dataset ``data_dir``."""
     from cogrobot.data.dataset import PreparedDataset
-    from cogrobot.registry import get_registry
 
+    config = assembler.config
     if task not in TASKS:
         raise ConfigError(f"unknown training task '{task}'; valid tasks: {', '.join(TASKS)}")
-    registry = registry or get_registry()
     tcfg = config.train.for_task(task)
     clips = PreparedDataset(data_dir, "train")
-    torch.manual_seed(config.seed)  # a randomly initialised text encoder (tests) must be the same on resume
     if task == "autoencoder":
-        gen = build_generator(task, config, registry, 384, run_dir)  # text width is irrelevant to the autoencoder
-        if not getattr(gen, "autoencoder_trainable", False):
+        if not assembler.trains_autoencoder:
             raise ConfigError(
                 f"generator '{config.generator.type}' comes with a pretrained autoencoder; "
                 "skip 'cogrobot train autoencoder'"
             )
+        gen = task_generator(task, assembler, run)
         gen.freeze_autoencoder(False)
         ae = gen.autoencoder
         loader = IndexedLoaderFactory(
             ClipsAndFlows(clips), tcfg.batch_size, seed=config.seed, collate=_stack, num_workers=tcfg.num_workers
         )
         return TrainTask(task, ae, ae.loss, loader, tcfg.batch_size)
-    encoder = _text_encoder(config, registry)
-    gen = build_generator(task, config, registry, encoder.dim, run_dir)
+    encoder = assembler.text_encoder()
+    gen = task_generator(task, assembler, run)
     f, h, w = gen.video_shape
     item = clips[0]
     if tuple(item["video"].shape) != (f, 3, h, w):
@@ -189,28 +149,22 @@ def build_task(task: str, config: RunConfig, run_dir: str | Path, data_dir: str 
         )
     collate = VideoCollate(task, TextTable(encoder, clips.instructions))
     items = clips
-    if tcfg.cache_latents and getattr(gen, "_ae_frozen", False):
-        items = _latent_clips(task, gen, clips, data_dir, run_dir, progress=tcfg.progress)
+    if tcfg.cache_latents and isinstance(gen, LatentVideoGenerator) and gen.autoencoder_frozen:
+        items = _latent_clips(task, gen, clips, data_dir, run, progress=tcfg.progress)
     loader = IndexedLoaderFactory(
         items, tcfg.batch_size, seed=config.seed, collate=collate, num_workers=tcfg.num_workers
     )
     return TrainTask(task, gen, gen.loss, loader, tcfg.batch_size)
 
 
-def latent_cache_root(run_dir: str | Path) -> Path:
-    """Where a run's latent caches live: beside its autoencoder (shared with it), else ``train/latents``."""
-    ae = task_dir(run_dir, "autoencoder")
-    return (ae.resolve() / "latents") if ae.is_dir() else Path(run_dir) / "train" / "latents"
-
-
-def _latent_clips(task: str, gen, clips, data_dir, run_dir, progress: bool = True) -> Dataset:
+def _latent_clips(task: str, gen, clips, data_dir, run: RunDir, progress: bool = True) -> Dataset:
     """The split as pre-encoded latents; under torchrun rank 0 encodes while the others wait, then all read."""
     from cogrobot.data.store import read_manifest
     from cogrobot.train.latents import TASK_KINDS, LatentClips, cached_latents
     from cogrobot.train.loop import dist_info, init_distributed
 
     content_hash = read_manifest(data_dir).get("content_hash") or ""
-    kw = dict(cache_root=latent_cache_root(run_dir), content_hash=content_hash, split="train", progress=progress)
+    kw = dict(cache_root=run.latent_cache, content_hash=content_hash, split="train", progress=progress)
     rank, world, _ = dist_info()
     if world > 1:
         init_distributed()
@@ -227,37 +181,32 @@ def _latent_clips(task: str, gen, clips, data_dir, run_dir, progress: bool = Tru
 # ---------------------------------------------------------------------------------------- entry points
 def train(
     task: str,
-    config: RunConfig,
-    run_dir: str | Path,
+    assembler: Assembler,
+    run: RunDir,
     data_dir: str | Path,
     *,
     resume: bool = False,
     init_from: str | Path | None = None,
-    registry=None,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Train ``task`` into ``<run_dir>/train/<task>``; returns the trainer's summary.
+    """Train ``task`` of ``assembler``'s run config into ``run``'s ``train/<task>``; returns the trainer's summary.
 
     ``resume`` continues from the newest checkpoint there (same losses as an uninterrupted run);
     ``init_from`` (or ``train.init_from``) starts from another run's weights instead of random ones.
     Works the same under ``torchrun`` (every rank calls it; rank 0 writes).
     """
     from cogrobot.data.store import read_manifest
-    from cogrobot.registry import get_registry
 
-    registry = registry or get_registry()
-    config = resolve(config, registry)
-    out = task_dir(run_dir, task)
+    config = assembler.config
+    out = run.training(task)
     tcfg = config.train.for_task(task)
     check_resume(out, tcfg, resume)
     manifest = read_manifest(data_dir)
-    built = build_task(task, config, run_dir, data_dir, registry)
+    built = build_task(task, assembler, run, data_dir)
     trainer = Trainer(built, tcfg, out, seed=config.seed, resume=resume, init_from=init_from, log=log)
     if trainer.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        write_text(out / "run.yaml", config.to_yaml())
-        write_json(
-            out / "data.json",
+        out.record(
+            config,
             {
                 "data_dir": str(Path(data_dir).resolve()),
                 "normalizer": manifest["normalizer"],
@@ -268,16 +217,16 @@ def train(
     return trainer.fit()
 
 
-def check_resume(out: Path, tcfg, resume: bool) -> None:
+def check_resume(out: TrainDir, tcfg, resume: bool) -> None:
     """Refuse to mix runs: no resume over a different batch size, no fresh start over existing checkpoints."""
     from cogrobot.train.state import latest
 
-    found = latest(out / "checkpoints")
+    found = latest(out.checkpoints)
     if found is None:
         return
     if not resume:
         raise ConfigError(
-            f"{out} already holds checkpoints (newest {found.name}); pass --resume to continue it "
+            f"{out.root} already holds checkpoints (newest {found.name}); pass --resume to continue it "
             "or use another --run-dir"
         )
     old = json.loads((found / "state.json").read_text()).get("config", {})
@@ -286,23 +235,3 @@ def check_resume(out: Path, tcfg, resume: bool) -> None:
             f"{found}: was trained with train.batch_size {old.get('batch_size')}, now "
             f"{tcfg.batch_size}; a resume needs the same global batch"
         )
-
-
-def train_autoencoder(config: RunConfig, run_dir, data_dir, **kw) -> dict[str, Any]:
-    """The run's video autoencoder, on RGB clips and flow videos (once per dataset; frozen afterwards)."""
-    return train("autoencoder", config, run_dir, data_dir, **kw)
-
-
-def train_text_to_flow(config: RunConfig, run_dir, data_dir, **kw) -> dict[str, Any]:
-    """The flow video from (first frame, text), conditioner none."""
-    return train("text-to-flow", config, run_dir, data_dir, **kw)
-
-
-def train_flow_to_video(config: RunConfig, run_dir, data_dir, **kw) -> dict[str, Any]:
-    """The RGB clip from (first frame, text, ground-truth flow video) with the run's conditioner."""
-    return train("flow-to-video", config, run_dir, data_dir, **kw)
-
-
-def train_sft(config: RunConfig, run_dir, data_dir, **kw) -> dict[str, Any]:
-    """The RGB clip from (first frame, text), conditioner none: the SFT baseline."""
-    return train("sft", config, run_dir, data_dir, **kw)

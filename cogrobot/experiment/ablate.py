@@ -68,10 +68,10 @@ def _metric(summary: dict, key: str) -> float | None:
 
 
 def run_ablation(
-    configs: list[str | None], over: list[str], seeds: int, out: str | Path, sets: list[str] = (), log=print
+    configs: list[str | None], over: list[str], seeds: int, out: str | Path, registry, sets: list[str] = (), log=print
 ) -> dict:
     """Run every (dataset, variant, seed); write ``ablation.json`` and ``ablation.md`` into ``out``."""
-    from cogrobot.pipeline import run_pipeline
+    from cogrobot.experiment.stages import run_experiment
 
     out = Path(out)
     grid = variants(parse_over(over))
@@ -83,7 +83,7 @@ def run_ablation(
                 cfg = _config_for(path, variant, sets, s, out)  # validated before anything runs
                 run_dir = out / dataset / label(variant).replace("=", "-").replace(",", "_") / f"seed{s}"
                 log(f"== {dataset} | {label(variant)} | seed {s} -> {run_dir}")
-                ctx = run_pipeline(cfg, run_dir, log=log)
+                ctx = run_experiment(cfg, run_dir, registry=registry, log=log)
                 summary = ctx.results.get("evaluate", {})
                 rows.append(
                     {

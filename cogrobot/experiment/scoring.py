@@ -1,0 +1,165 @@
+"""Scoring trained video runs on their validation clips: the evaluate stage, ``cogrobot eval-video`` and
+``cogrobot eval-flow`` share this code, so a run trained stage by stage is scored as ``cogrobot run``
+scores its own.
+
+- :func:`score_video_run`: plan each clip from its first frame and instruction (text-to-flow then
+  flow-to-video, or SFT) and score PSNR/SSIM/LPIPS/FVD, flow EPE, a still frame, the autoencoder's
+  ceiling and, with flow, the clip from the ground-truth flow.
+- :func:`score_flow_run`: the end-point error of the generated flow against the ground truth, against
+  predicting zero flow, and the autoencoder's own floor; :func:`write_flow_preview` pictures it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cogrobot import media
+from cogrobot.core import LatentVideoGenerator
+from cogrobot.core.errors import ConfigError, DataError
+from cogrobot.data.dataset import PreparedDataset, to_uint8
+from cogrobot.data.store import load_normalizer
+from cogrobot.rundir import RunDir
+
+
+def evenly_spaced(n_total: int, n: int) -> list[int]:
+    """Up to ``n`` distinct indices of ``range(n_total)``, evenly spaced from the first to the last."""
+    return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, min(n, n_total))})
+
+
+def score_video_run(
+    run: RunDir, data_dir, registry, *, clips: int, seed: int, steps: int, eval_config=None, keep_samples: int = 0
+) -> tuple[dict, dict, str]:
+    """Generate ``clips`` evenly spaced validation clips of ``data_dir`` with ``run``'s models; score them.
+
+    Clip i is planned with noise seed ``seed + i``. Returns the metrics dict, the first
+    ``keep_samples`` clips' arrays (ids, text, gt, gt_flow, gen_flow, pred) and the video task.
+    """
+    from cogrobot.control.planner import VideoPlanner
+    from cogrobot.eval.evaluate import VideoEvaluator
+
+    val = PreparedDataset(data_dir, "val")
+    if len(val) == 0:
+        raise DataError(f"{data_dir}: the validation split has no clips; raise data.val_fraction or add episodes")
+    models = run.load_video_models(registry)
+    if models.video is None:
+        raise ConfigError(f"{run.root}: no video model (train/flow-to-video or train/sft) to score")
+    planner = VideoPlanner(models.text_encoder, models.video, models.flow, steps=steps)
+    norm = load_normalizer(data_dir)
+    evaluator = VideoEvaluator(eval_config)
+    keep = {k: [] for k in ("ids", "text", "gt", "gt_flow", "gen_flow", "pred")}
+    for n, i in enumerate(evenly_spaced(len(val), clips)):
+        item = val[i]
+        gt, gt_flow = to_uint8(item["video"][None]), to_uint8(item["flow_video"][None])  # (F, H, W, 3) uint8
+        planner.reset(seed + i, None)
+        plan = planner.plan(gt[0], item["instruction"], 0)
+        mag = float(item["flow_max_mag"])
+        flow_gt = norm.decode(gt_flow, mag)[None]
+        flow_pred = norm.decode(plan.flow_video, mag)[None] if plan.flow_video is not None else None
+        cid = f"{item['episode']}@{item['start']}"
+        chw = lambda v: np.moveaxis(v, -1, -3)[None]  # noqa: E731  (F, H, W, 3) -> (1, F, 3, H, W)
+        oracle = None
+        if models.video.uses_flow:  # the same clip from the ground-truth flow: what perfect flow would give
+            oracle = chw(planner.video_from_flow(gt[0], item["instruction"], gt_flow))
+        recon = None
+        if isinstance(models.video, LatentVideoGenerator):
+            with torch.no_grad():
+                recon = chw(to_uint8(models.video.decode(models.video.encode(item["video"][None]))))
+        evaluator.update(
+            chw(plan.frames), chw(gt), flow_pred, flow_gt, [cid], pred_from_gt_flow=oracle, reconstruction=recon
+        )
+        if n < keep_samples:
+            for k, v in zip(keep, (cid, item["instruction"], gt, gt_flow, plan.flow_video, plan.frames)):
+                keep[k].append(v)
+    return evaluator.result(), keep, models.video_task
+
+
+def score_flow_run(
+    run: RunDir,
+    data_dir,
+    registry,
+    *,
+    split: str = "val",
+    clips: int = 0,
+    seed: int = 0,
+    steps: int = 10,
+    preview_clips: int = 0,
+) -> tuple[dict, list]:
+    """EPE of ``run``'s generated flow on ``clips`` evenly spaced clips of ``split`` (0 = all).
+
+    Clip i is sampled with noise seed ``seed + i``. Returns the result (summaries with 95% t-intervals of
+    the EPE, of zero flow, of their paired difference and of the autoencoder floor, and per-clip rows)
+    and, for ``preview_clips`` evenly spaced clips, (index, RGB clip, ground-truth flow video,
+    generated flow video) as uint8 (F, H, W, 3).
+    """
+    from cogrobot.eval import metrics as M
+    from cogrobot.eval.stats import summarize
+
+    models = run.load_video_models(registry)
+    gen, encoder = models.flow, models.text_encoder
+    if gen is None:
+        raise ConfigError(f"{run.root}: no text-to-flow model (train/text-to-flow/model)")
+    ds = PreparedDataset(data_dir, split)
+    if len(ds) == 0:
+        raise DataError(f"{data_dir}: split '{split}' has no clips")
+    norm = load_normalizer(data_dir)
+    picked = evenly_spaced(len(ds), clips) if clips else list(range(len(ds)))
+    shown = {picked[j] for j in evenly_spaced(len(picked), preview_clips)} if preview_clips else set()
+    panels = []
+    epe, zero, floor, where = [], [], [], []
+    for i in picked:
+        it = ds[i]
+        tokens, mask = encoder.encode([it["instruction"]])
+        g = torch.Generator().manual_seed(seed + i)  # one noise seed per clip
+        video = gen.sample(it["first_frame"][None], tokens, mask, steps=steps, generator=g)
+        mag = float(it["flow_max_mag"])
+        gt = torch.as_tensor(norm.decode(to_uint8(it["flow_video"][None]), mag))[None]
+        pred = torch.as_tensor(norm.decode(to_uint8(video), mag))[None]
+        epe.append(float(M.epe_per_clip(pred, gt)[0]))
+        zero.append(float(M.zero_flow_epe_per_clip(gt)[0]))
+        with torch.no_grad():  # the autoencoder's own error on this flow video: no generator gets below it
+            rec = gen.decode(gen.encode(it["flow_video"][None])).clamp(-1, 1)
+        floor.append(float(M.epe_per_clip(torch.as_tensor(norm.decode(to_uint8(rec), mag))[None], gt)[0]))
+        where.append((str(it["episode"]), int(it["start"])))
+        if i in shown:
+            panels.append((i, to_uint8(it["video"][None]), to_uint8(it["flow_video"][None]), to_uint8(video)))
+    diff = [a - b for a, b in zip(epe, zero)]
+    result = {
+        "run": str(run.root),
+        "data": str(data_dir),
+        "split": split,
+        "clips": len(picked),
+        "seed": seed,
+        "steps": steps,
+        "epe": summarize(epe),
+        "epe_zero_flow": summarize(zero),
+        "epe_minus_zero": summarize(diff),
+        "epe_autoencoder": summarize(floor),
+        "clips_beating_zero": int(sum(d < 0 for d in diff)),
+        "per_clip": [
+            {"index": i, "episode": e, "start": t, "epe": a, "epe_zero_flow": z, "epe_autoencoder": f}
+            for i, (e, t), a, z, f in zip(picked, where, epe, zero, floor)
+        ],
+    }
+    return result, panels
+
+
+def write_flow_preview(path: str | Path, panels, per_clip, columns: int = 5, scale: int = 2) -> tuple[Path, Path]:
+    """A .png grid (``columns`` evenly spaced frames) and a .gif of every frame, three rows per clip:
+    RGB, ground-truth flow, generated flow (``panels`` from :func:`score_flow_run`)."""
+    path = Path(path)
+    scores = {r["index"]: r for r in per_clip}
+    frames = panels[0][1].shape[0]
+    cols = np.linspace(0, frames - 1, min(columns, frames)).round().astype(int)
+    rows = [[v[c] for c in cols] for _, *videos in panels for v in videos]
+    labels = [
+        f"clip {i} ({scores[i]['episode']} from frame {scores[i]['start']}): EPE {scores[i]['epe']:.2f} px, "
+        f"zero flow {scores[i]['epe_zero_flow']:.2f} px"
+        for i, *_ in panels
+    ]
+    grid = media.write_image(path.with_suffix(".png"), media.tile_images(rows, scale=scale), captions=labels)
+    # one GIF frame: clips side by side, rows RGB / ground-truth flow / generated flow, all at frame t
+    anim = [media.tile_images([[p[1 + k][t] for p in panels] for k in range(3)], scale=scale) for t in range(frames)]
+    return grid, media.write_animation(path.with_suffix(".gif"), np.stack(anim))

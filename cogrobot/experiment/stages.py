@@ -1,0 +1,255 @@
+"""The stages of ``cogrobot run``: build, then the video experiment.
+
+build -> episodes -> prepare -> autoencoder -> text-to-flow -> video (flow-to-video, or sft when the
+conditioner is ``none``) -> evaluate -> report. Episodes, prepare, the autoencoder and text-to-flow are
+*shared*: their outputs live in ``<output_dir>/cache`` keyed by what they read, so the variants of an
+ablation (which differ in the conditioner only) make the data, the autoencoder and the text-to-flow
+model once. Every component comes from the run's :class:`~cogrobot.assembler.Assembler`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from cogrobot.assembler import Assembler
+from cogrobot.config import RunConfig
+from cogrobot.core.errors import ConfigError, DataError
+from cogrobot.experiment.pipeline import RunContext, Stage, run_pipeline
+from cogrobot.rundir import RunDir
+
+
+def _hash(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _folder_fingerprint(assembler: Assembler) -> str:
+    """Names, sizes and modification times of a folder source, so edited files redo the stages."""
+    ep = assembler.config.episodes
+    if ep.source == "simulate" or not ep.path or not Path(ep.path).exists():
+        return ""
+    root = Path(ep.path)
+    files = sorted(p for p in ([root] if root.is_file() else root.rglob("*")) if p.is_file())
+    return "|".join(f"{p.relative_to(root.parent)}:{p.stat().st_size}:{p.stat().st_mtime_ns}" for p in files)
+
+
+def _link(target: Path, link: Path) -> None:
+    """Make ``link`` point at ``target`` (a symlink, replaced atomically if it exists)."""
+    link.parent.mkdir(parents=True, exist_ok=True)
+    if link.is_symlink() and os.readlink(link) == str(target.resolve()):
+        return
+    if link.exists() and not link.is_symlink():
+        raise ConfigError(f"{link} exists and is not a link to {target}; remove it or use another --run-dir")
+    tmp = link.with_name(f".{link.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(target.resolve(), target_is_directory=True)
+    os.replace(tmp, link)
+
+
+#: Training settings that do not change what a training learns (kept out of stage keys).
+_BOOKKEEPING = ("progress", "log_every", "checkpoint_every", "keep_last", "num_workers", "cache_latents", "per_task")
+
+
+def _train_fingerprint(task: str, config: RunConfig) -> str:
+    """The training settings ``task`` really uses: ``train`` with its ``per_task`` entry applied."""
+    data = config.train.for_task(task).model_dump(mode="json")
+    return _hash(json.dumps({k: v for k, v in data.items() if k not in _BOOKKEEPING}, sort_keys=True))
+
+
+def _autoencoder_fingerprint(assembler: Assembler) -> str:
+    """The autoencoder's inputs: its training settings and the generator fields it is built from.
+
+    The generator says which of its fields those are (``autoencoder_config``): changing the diffusion or
+    denoiser-only fields reuses the trained autoencoder.
+    """
+    cls = assembler.cls("generator")
+    fields = cls.autoencoder_config(cls.parse_config(assembler.config.generator.params))
+    text = json.dumps({"type": cls.name, "params": fields}, sort_keys=True, default=str)
+    return _hash(f"{text}|{_train_fingerprint('autoencoder', assembler.config)}")
+
+
+def _attach(ctx: RunContext, run: RunDir, *tasks: str) -> None:
+    """Link the trained models of shared upstream stages into ``run``'s ``train/`` (reused or fresh)."""
+    for task in tasks:
+        if task in ctx.results:
+            _link(Path(ctx.results[task]["dir"]), run.training(task).root)
+
+
+def _train(task: str, ctx: RunContext, run: RunDir) -> dict:
+    from cogrobot.train.state import latest
+    from cogrobot.train.tasks import train
+
+    resume = latest(run.training(task).checkpoints) is not None  # a killed run continues
+    data_dir = ctx.results["prepare"]["out"]
+    summary = train(task, ctx.assembler, run, data_dir, resume=resume, log=ctx.log)
+    return {"task": task, "dir": str(run.training(task).root), **summary}
+
+
+def stage_build(ctx: RunContext, out: Path) -> dict:
+    """Build every configured component once (the later stages use these) and record what was built."""
+    rows = {}
+    for slot, obj in ctx.assembler.build_all().items():
+        n = sum(p.numel() for p in obj.parameters()) if hasattr(obj, "parameters") else 0
+        rows[slot] = {"type": obj.name, "class": f"{type(obj).__module__}.{type(obj).__qualname__}", "parameters": n}
+    return {"components": rows}
+
+
+# ------------------------------------------------------------------------------------------ stages
+def stage_episodes(ctx: RunContext, out: Path) -> dict:
+    ep = ctx.config.episodes
+    if ep.source == "simulate":
+        from cogrobot.sim.demos import generate_demos
+
+        if ctx.config.simulator is None:
+            raise ConfigError("episodes.source is 'simulate' but the config has no simulator; set --simulator NAME")
+        summary = generate_demos(ctx.assembler.simulator(), ep.count, out, first_seed=ep.first_seed)
+        if summary["successes"] < 2:
+            raise DataError(f"{out}: the expert succeeded {summary['successes']} times in {summary['attempts']} tries")
+        return {"episodes_dir": str(out), **summary}
+    if not ep.path:
+        raise ConfigError(f"episodes.source is '{ep.source}' but episodes.path is not set")
+    if ep.source == "import":
+        from cogrobot.data.importers import import_episodes
+
+        return {"episodes_dir": str(out), **import_episodes(ep.path, ep.format, out, camera=ep.camera)}
+    from cogrobot.data.episodes import list_episodes
+
+    found = list_episodes(ep.path)
+    if not found:
+        raise DataError(f"{ep.path}: no episode files (*.hdf5) found")
+    return {"episodes_dir": str(Path(ep.path).resolve()), "episodes": len(found)}
+
+
+def stage_prepare(ctx: RunContext, out: Path) -> dict:
+    from cogrobot.data.prepare import prepare_dataset
+
+    summary = prepare_dataset(ctx.results["episodes"]["episodes_dir"], out, ctx.config.data, ctx.assembler.flow())
+    return {"out": str(out), **{k: v for k, v in summary.items() if isinstance(v, (int, float, str, dict, list))}}
+
+
+def stage_autoencoder(ctx: RunContext, out: Path) -> dict:
+    return _train("autoencoder", ctx, RunDir(out))
+
+
+def stage_text_to_flow(ctx: RunContext, out: Path) -> dict:
+    _attach(ctx, RunDir(out), "autoencoder")
+    return _train("text-to-flow", ctx, RunDir(out))
+
+
+def stage_video(ctx: RunContext, out: Path) -> dict:
+    _attach(ctx, ctx.run, "autoencoder", "text-to-flow")
+    return _train(ctx.assembler.video_task, ctx, ctx.run)
+
+
+def stage_evaluate(ctx: RunContext, out: Path) -> dict:
+    """Generate every chosen validation clip from its first frame and instruction; score it."""
+    from cogrobot.eval.evaluate import write_metrics
+    from cogrobot.experiment.scoring import score_video_run
+
+    data_dir = ctx.results["prepare"]["out"]
+    _attach(ctx, ctx.run, "autoencoder", "text-to-flow")
+    s = ctx.config.sampling
+    result, keep, video_task = score_video_run(
+        ctx.run,
+        data_dir,
+        ctx.registry,
+        clips=s.clips,
+        seed=ctx.config.seed,
+        steps=s.steps,
+        eval_config=ctx.config.eval,
+        keep_samples=s.report_samples,
+    )
+    write_metrics(result, ctx.run.metrics_file, ctx.run.metrics_table)
+    arrays = {
+        f"{k}_{j}": v for k in ("gt", "gt_flow", "gen_flow", "pred") for j, v in enumerate(keep[k]) if v is not None
+    }
+    np.savez_compressed(out / "samples.npz", **arrays)
+    summary = {"clips": len(result["clips"]), "ids": keep["ids"], "text": keep["text"], "video_task": video_task}
+    for name, entry in result.get("metrics", {}).items():
+        summary[name] = entry.get("mean", entry.get("value"))
+    return summary
+
+
+def stage_report(ctx: RunContext, out: Path) -> dict:
+    from cogrobot.eval.report import Sample, write_report
+
+    ev = ctx.results["evaluate"]
+    arrays = np.load(ctx.outputs["evaluate"] / "samples.npz")
+    samples = [
+        Sample(cid, arrays[f"gt_{j}"], arrays[f"gt_flow_{j}"], arrays.get(f"gen_flow_{j}"), arrays[f"pred_{j}"], text)
+        for j, (cid, text) in enumerate(zip(ev["ids"], ev["text"]))
+    ]
+    metrics = json.loads(ctx.run.metrics_file.read_text())
+    path = write_report(ctx.run.report_file, ctx.config.to_yaml(), ctx.run.root, metrics, samples)
+    return {"report": str(path)}
+
+
+def _has_episodes(assembler: Assembler) -> bool:
+    return assembler.config.episodes.source != "simulate" or assembler.config.simulator is not None
+
+
+def _trains_video(assembler: Assembler) -> bool:
+    return _has_episodes(assembler) and assembler.config.generator is not None
+
+
+def _trains_autoencoder(assembler: Assembler) -> bool:
+    return _trains_video(assembler) and assembler.trains_autoencoder
+
+
+def _uses_flow(assembler: Assembler) -> bool:
+    return _trains_video(assembler) and assembler.uses_flow
+
+
+def default_stages() -> list[Stage]:
+    """The stages of ``cogrobot run``, in order (see the module docstring)."""
+
+    def shared(name, fn, reads, after, enabled, **kw):
+        return Stage(name, fn, reads=reads, after=after, enabled=enabled, shared=True, **kw)
+
+    return [
+        Stage(
+            "build",
+            stage_build,
+            reads=tuple(s for s in RunConfig.model_fields if s not in ("name", "output_dir")),
+            after=(),
+        ),
+        shared(
+            "episodes", stage_episodes, ("episodes", "simulator"), (), _has_episodes, fingerprint=_folder_fingerprint
+        ),
+        shared("prepare", stage_prepare, ("data", "flow"), ("episodes",), _has_episodes),
+        shared(
+            "autoencoder",
+            stage_autoencoder,
+            ("seed",),
+            ("prepare",),
+            _trains_autoencoder,
+            fingerprint=_autoencoder_fingerprint,
+        ),
+        shared(
+            "text-to-flow",
+            stage_text_to_flow,
+            ("generator", "text_encoder", "seed"),
+            ("prepare", "autoencoder"),
+            _uses_flow,
+            fingerprint=lambda assembler: _train_fingerprint("text-to-flow", assembler.config),
+        ),
+        Stage(
+            "video",
+            stage_video,
+            reads=("generator", "text_encoder", "conditioner", "seed"),
+            after=("prepare", "autoencoder", "text-to-flow"),
+            enabled=_trains_video,
+            fingerprint=lambda assembler: _train_fingerprint(assembler.video_task, assembler.config),
+        ),
+        Stage("evaluate", stage_evaluate, reads=("sampling", "eval"), after=("video",), enabled=_trains_video),
+        Stage("report", stage_report, reads=(), after=("evaluate",), enabled=_trains_video),
+    ]
+
+
+def run_experiment(config: RunConfig, run_dir=None, *, registry, force: bool = False, log=print) -> RunContext:
+    """``cogrobot run``: the stages above over ``run_dir`` (default ``<output_dir>/<name>``)."""
+    return run_pipeline(config, run_dir, registry=registry, stages=default_stages(), force=force, log=log)
