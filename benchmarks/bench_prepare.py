@@ -54,18 +54,23 @@ def cut_clips(folder: Path, cfg) -> list:
     return clips
 
 
+def build_flow(flow: dict):
+    """The estimator of a spec such as ``{"type": "dis", "preset": "fast"}``, built through the registry."""
+    from cogrobot.registry import get_registry
+
+    spec = dict(flow)
+    return get_registry().build("flow", spec.pop("type"), spec)
+
+
 def bare_rate(folder: Path, cfg, flow: dict) -> tuple[float, int]:
     """Clips/s of the estimator alone on the very clips prepare cuts (frames loaded beforehand)."""
     import cv2
     import torch
 
-    from cogrobot.registry import get_registry
-
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     clips = cut_clips(folder, cfg)
-    spec = dict(flow)
-    est = get_registry().build("flow", spec.pop("type"), spec)
+    est = build_flow(flow)
     est.from_first(clips[0])  # warm-up
     t0 = time.perf_counter()
     for c in clips:
@@ -78,8 +83,8 @@ def pipeline_rate(folder: Path, cfg, flow: dict, workers: int) -> tuple[float, i
 
     out = Path(tempfile.mkdtemp(prefix="bench-prepare-"))
     try:
-        t0 = time.perf_counter()
-        s = prepare_dataset(folder, out, cfg.model_copy(update={"workers": workers}), flow, progress=False)
+        t0 = time.perf_counter()  # building the estimator counts, as prepare built its workers' own before
+        s = prepare_dataset(folder, out, cfg.model_copy(update={"workers": workers}), build_flow(flow), progress=False)
         dt = time.perf_counter() - t0
     finally:
         shutil.rmtree(out, ignore_errors=True)

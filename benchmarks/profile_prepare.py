@@ -28,7 +28,7 @@ from pathlib import Path
 
 REPLAY = None
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_prepare import cut_clips, make_episodes  # noqa: E402
+from bench_prepare import build_flow, cut_clips, make_episodes  # noqa: E402
 
 
 def _cpu() -> float:
@@ -41,13 +41,10 @@ def bare_cpu(folder: Path, cfg, flow: dict, repeat: int) -> tuple[float, int]:
     import cv2
     import torch
 
-    from cogrobot.registry import get_registry
-
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     clips = cut_clips(folder, cfg)
-    spec = dict(flow)
-    est = get_registry().build("flow", spec.pop("type"), spec)
+    est = build_flow(flow)
     global REPLAY
     REPLAY = est.from_first(clips[len(clips) // 2])
     best = float("inf")
@@ -59,37 +56,29 @@ def bare_cpu(folder: Path, cfg, flow: dict, repeat: int) -> tuple[float, int]:
     return best / len(clips), len(clips)
 
 
-class _Replay:
-    """A stand-in estimator that returns a copy of one real flow for every clip: prepare minus the estimator."""
+def _replay(flow):
+    """A stand-in DIS estimator that returns a copy of one real flow for every clip: prepare minus the estimator.
 
-    def __init__(self, flow):
-        self.flow = flow
+    It keeps DIS's name, config and ``gil_free``, and its copies (one per worker thread) replay too.
+    """
+    from cogrobot.plugins.flow_opencv import DISFlow
 
-    def from_first(self, frames):
-        return self.flow.copy()
+    class Replay(DISFlow):
+        def from_first(self, frames):
+            return flow.copy()
 
-    def clips_from_first(self, frames, clips):
-        for _ in clips:
-            yield self.flow.copy()
+        def clips_from_first(self, frames, clips):
+            for _ in clips:
+                yield flow.copy()
+
+    return Replay()
 
 
 def pipeline_cpu(folder: Path, cfg, flow: dict, workers: int, repeat: int, replay=None) -> tuple[float, float]:
     """(CPU seconds, wall seconds) per clip of a whole prepare run with ``workers`` (best CPU of ``repeat``).
 
-    ``replay`` (a flow array): the estimator is replaced by :class:`_Replay`, so the time is ``o`` alone.
+    ``replay`` (a flow array): the estimator is replaced by :func:`_replay`'s, so the time is ``o`` alone.
     """
-    from cogrobot.data import workers as mod
-
-    saved = mod._estimator
-    if replay is not None:
-        mod._estimator = lambda: _Replay(replay)  # forked workers inherit the patch
-    try:
-        return _pipeline_cpu(folder, cfg, flow, workers, repeat)
-    finally:
-        mod._estimator = saved
-
-
-def _pipeline_cpu(folder: Path, cfg, flow: dict, workers: int, repeat: int) -> tuple[float, float]:
     from cogrobot.data.prepare import prepare_dataset
 
     best = (float("inf"), 0.0)
@@ -97,7 +86,8 @@ def _pipeline_cpu(folder: Path, cfg, flow: dict, workers: int, repeat: int) -> t
         out = Path(tempfile.mkdtemp(prefix="prof-prepare-"))
         try:
             c0, t0 = _cpu(), time.perf_counter()
-            s = prepare_dataset(folder, out, cfg.model_copy(update={"workers": workers}), flow, progress=False)
+            est = build_flow(flow) if replay is None else _replay(replay)
+            s = prepare_dataset(folder, out, cfg.model_copy(update={"workers": workers}), est, progress=False)
             c1, t1 = _cpu(), time.perf_counter()
         finally:
             shutil.rmtree(out, ignore_errors=True)
@@ -115,7 +105,7 @@ STAGES = {
         "read_direct_chunk",
         "h5py",
         "episodes.py",
-        "importers.py",
+        "frames.py",
     ],
     "resize": ["resize"],
     "flow encode (video)": ["cartToPolar", "flowviz", "multiply", "take'", "numpy.ufunc' objects>", "minimum"],
@@ -138,7 +128,8 @@ def stage_times(folder: Path, cfg, flow: dict, n_clips: int, workers: int, repla
     """CPU time (thread clock, no profiler) of each part of each stage, and of the rest of prepare, in ms per clip."""
     import threading
 
-    from cogrobot.data import workers as mod
+    from cogrobot.data.flow_stage import FlowStage
+    from cogrobot.data.write_stage import WriteStage
 
     spent: dict[str, float] = {}
     lock = threading.Lock()
@@ -154,8 +145,9 @@ def stage_times(folder: Path, cfg, flow: dict, n_clips: int, workers: int, repla
 
         return wrapper
 
+    stages = (("stage 1", FlowStage), ("stage 2", WriteStage))
     saved = {}
-    for label, stage in (("stage 1", mod.flow_task), ("stage 2", mod.write_task)):
+    for label, stage in stages:  # the classes' methods: prepare makes its own stage objects
         saved[label] = (stage.load, stage.run, stage.finish)
         stage.load = timed(f"{label} load", stage.load)
         stage.run = timed(f"{label} run", stage.run)
@@ -163,7 +155,7 @@ def stage_times(folder: Path, cfg, flow: dict, n_clips: int, workers: int, repla
     try:
         total, _ = pipeline_cpu(folder, cfg, flow, workers, 1, replay)
     finally:
-        for label, stage in (("stage 1", mod.flow_task), ("stage 2", mod.write_task)):
+        for label, stage in stages:
             stage.load, stage.run, stage.finish = saved[label]
     print(f"\nCPU ms per clip by stage part, {workers} worker(s), estimator replaced by a replay (thread clock)")
     for name, t in spent.items():
@@ -177,24 +169,26 @@ def stage_times(folder: Path, cfg, flow: dict, n_clips: int, workers: int, repla
 
 def profile(folder: Path, cfg, flow: dict, n_clips: int) -> None:
     """cProfile (CPU clock) of a 1-worker prepare with the helper thread's work done in line."""
-    from cogrobot.data import prepare, workers
+    from cogrobot.data import pool, prepare
 
     def inline(stage, tasks):
         for t in tasks:
             yield stage(t)
 
-    saved = workers._ahead
-    workers._ahead = inline
+    saved = pool._ahead
+    pool._ahead = inline
     out = Path(tempfile.mkdtemp(prefix="prof-prepare-"))
     prof = cProfile.Profile(time.process_time)
     try:
-        prepare.prepare_dataset(folder, out, cfg.model_copy(update={"workers": 1}), flow, progress=False)  # warm
+        one = cfg.model_copy(update={"workers": 1})
+        prepare.prepare_dataset(folder, out, one, build_flow(flow), progress=False)  # warm
         shutil.rmtree(out)
+        est = build_flow(flow)
         prof.enable()
-        prepare.prepare_dataset(folder, out, cfg.model_copy(update={"workers": 1}), flow, progress=False)
+        prepare.prepare_dataset(folder, out, one, est, progress=False)
         prof.disable()
     finally:
-        workers._ahead = saved
+        pool._ahead = saved
         shutil.rmtree(out, ignore_errors=True)
     stats = pstats.Stats(prof).stats
     groups: dict[str, float] = {}

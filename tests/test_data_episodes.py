@@ -170,11 +170,11 @@ def test_read_frames_inflates_our_chunks_and_reports_a_damaged_one(tmp_path, mon
     a one-line error naming the file, whichever inflater met it first."""
     import zlib
 
-    from cogrobot.data import importers
+    from cogrobot.data import frames as frames_mod
     from cogrobot.data.episodes import read_frames
 
     if inflater == "zlib":
-        monkeypatch.setattr(importers, "_inflater", lambda: ((lambda buf, size: zlib.decompress(buf)), (zlib.error,)))
+        monkeypatch.setattr(frames_mod, "_inflater", lambda: ((lambda buf, size: zlib.decompress(buf)), (zlib.error,)))
     ep = synthetic_episode(steps=10, size=16)
     path = tmp_path / "ep.hdf5"
     write_episode(path, ep)

@@ -1,4 +1,5 @@
-"""prepare_dataset + the loader: layout, reuse, resume, bad inputs, low-motion filter, determinism."""
+"""prepare_dataset + the dataset and the trainer's loader over it: layout, reuse, resume, bad inputs, low-motion
+filter, determinism."""
 
 import json
 import shutil
@@ -9,16 +10,23 @@ import pytest
 import torch
 
 from cogrobot.core import DataError
-from cogrobot.data import prepare as prepare_mod
-from cogrobot.data.dataset import PreparedDataset, ResumableBatchSampler, make_loader
+from cogrobot.data.dataset import PreparedDataset
 from cogrobot.data.episodes import write_episode
 from cogrobot.data.flowviz import video_to_flow
-from cogrobot.data.prepare import prepare_dataset
+from cogrobot.data.hashing import json_digest
+from cogrobot.data.prepare import prepare_dataset as _prepare
 from cogrobot.data.store import load_normalizer, open_split, read_manifest
 from cogrobot.data.synthetic import synthetic_episode
+from cogrobot.plugins.flow_opencv import DISFlow
+from cogrobot.train.data import IndexedLoaderFactory
 
 SIZE = 32
 CFG = {"size": SIZE, "workers": 1, "val_fraction": 0.25}
+
+
+def prepare_dataset(episodes, out, data, flow=None, **kw):
+    """prepare_dataset with a fresh DIS estimator (the default flow of a run) unless one is given."""
+    return _prepare(episodes, out, data, DISFlow() if flow is None else flow, **kw)
 
 
 def _episodes(folder, n=4, steps=45):
@@ -92,14 +100,14 @@ def test_reuse_and_resume(prepared, tmp_path):
     # A different parameter is not mistaken for the old result.
     other = prepare_dataset(eps, fresh, {**CFG, "min_motion": 1000.0}, progress=False)
     assert other["clips"] == {"train": 0, "val": 0} and other["filtered_low_motion"] == {"train": 12, "val": 1}
-    with pytest.raises(DataError, match="split 'train' has no clips"):
-        make_loader(fresh, "train", 4)
+    with pytest.raises(DataError, match="has 0 samples"):
+        IndexedLoaderFactory(PreparedDataset(fresh, "train"), 4, seed=0)
 
 
 @pytest.mark.parametrize("algo", ["sha1", None])  # None: a manifest from before inputs_algo (sha256)
 def test_manifest_hashed_with_an_older_algorithm_is_still_reused(prepared, tmp_path, algo):
     """Datasets prepared when input files were hashed with sha1 (or sha256) are still recognised, and changes too."""
-    from cogrobot.data.store import hash_files
+    from cogrobot.data.hashing import hash_files
 
     eps, out, summary = prepared
     old = tmp_path / "out"
@@ -107,7 +115,7 @@ def test_manifest_hashed_with_an_older_algorithm_is_still_reused(prepared, tmp_p
     m = json.loads((old / "manifest.json").read_text())
     assert m["inputs_algo"] == "xxh3_128" and all(len(h) == 32 for h in m["inputs"].values())
     m["inputs"] = {n: hash_files([eps / f"{n}.hdf5"], algo or "sha256") for n in m["inputs"]}
-    m["inputs_hash"] = prepare_mod._digest(m["inputs"])
+    m["inputs_hash"] = json_digest(m["inputs"])
     m.pop("inputs_algo") if algo is None else m.update(inputs_algo=algo)
     (old / "manifest.json").write_text(json.dumps(m))
     again = prepare_dataset(eps, old, CFG, progress=False)
@@ -178,31 +186,41 @@ def test_dataset_items(prepared):
     assert flow.shape == (1, 16, 2, SIZE, SIZE)
 
 
-def _order(loader):
-    return [b["start"].tolist() + [hash(tuple(b["episode"]))] for b in loader]
+def _order(batches):
+    return [b["start"].tolist() + [hash(tuple(b["episode"]))] for b in batches]
 
 
 def test_loader_deterministic_and_resumable(prepared):
+    """The trainer's loader over a prepared split: the order is a function of (seed, epoch), the same with loader
+    worker processes, and resuming at (epoch, step) continues it."""
     _, out, _ = prepared
-    a = make_loader(out, "train", 4, seed=3, num_workers=0, shuffle=True)
-    e0, e1 = _order(a), _order(a)  # iterating twice moves on to epoch 1
-    assert len(e0) == 3 and e0 != e1
-    b = make_loader(out, "train", 4, seed=3, num_workers=2, shuffle=True)
-    assert _order(b) == e0  # same seed, worker processes: same batches
-    c = make_loader(out, "train", 4, seed=3, num_workers=0, shuffle=True, epoch=1, start_step=1)
-    assert _order(c) == e1[1:]
-    c.batch_sampler.seek(4)  # global step 4 = epoch 1, batch 1
-    assert _order(c) == e1[1:]
-    assert _order(make_loader(out, "train", 4, seed=4, num_workers=0)) != e0
+    ds = PreparedDataset(out, "train")  # 12 clips: 3 global batches of 4
+    a = IndexedLoaderFactory(ds, 4, seed=3)
+    e0, e1 = _order(a(0)), _order(a(1))
+    assert len(a) == 3 and len(e0) == 3 and e0 != e1
+    assert _order(a(0)) == e0  # a function of (seed, epoch), not of what ran before
+    assert _order(IndexedLoaderFactory(ds, 4, seed=3, num_workers=2)(0)) == e0  # worker processes: same batches
+    assert _order(a(1, start=1)) == e1[1:]  # resumed at epoch 1, step 1
+    assert _order(IndexedLoaderFactory(ds, 4, seed=4)(0)) != e0
+    plain = IndexedLoaderFactory(ds, 4, seed=3, shuffle=False)
+    assert [b["start"].tolist() for b in plain(0)] == [ds.arrays["start"][i : i + 4].tolist() for i in (0, 4, 8)]
 
 
-def test_sampler_ranks_partition():
-    per = [ResumableBatchSampler(10, 2, seed=1, rank=r, world_size=3).epoch_indices(0) for r in range(3)]
-    assert all(len(p) == 4 for p in per)
-    assert set(np.concatenate(per).tolist()) == set(range(10))
-    s = ResumableBatchSampler(10, 4, seed=1, drop_last=True)
-    assert len(s) == 2 and all(len(b) == 4 for b in s)
-    assert json.dumps(list(ResumableBatchSampler(5, 2, shuffle=False))) == "[[0, 1], [2, 3], [4]]"
+def test_loader_ranks_take_disjoint_shares_of_each_global_batch(prepared):
+    _, out, _ = prepared
+    ds = PreparedDataset(out, "train")
+    one = IndexedLoaderFactory(ds, 6, seed=1, collate=list)  # 2 global batches of 6
+    whole = [[(x["episode"], x["start"]) for x in b] for b in one(0)]
+    ranks = [[[(x["episode"], x["start"]) for x in b] for b in one(0, rank=r, world_size=3)] for r in range(3)]
+    assert all(len(r) == 2 and all(len(b) == 2 for b in r) for r in ranks)
+    for step, batch in enumerate(whole):
+        shares = [set(r[step]) for r in ranks]
+        assert sum(map(len, shares)) == len(set().union(*shares)) == 6  # disjoint
+        assert set().union(*shares) == set(batch)  # together: the 1-process run's batch
+    # drop_last: 12 clips in global batches of 5 give 2 steps; the last 2 clips are not used in this epoch
+    assert len(IndexedLoaderFactory(ds, 5, seed=1)) == 2 and all(
+        len(b["start"]) == 5 for b in IndexedLoaderFactory(ds, 5, seed=1)(0)
+    )
 
 
 def test_percentile_of_counts_is_np_percentile_of_the_values_it_counts():
@@ -235,10 +253,12 @@ def test_presets_and_clip_geometry():
 
 def test_per_clip_normaliser_and_run_config_sections(prepared, tmp_path):
     from cogrobot.config import load_config
+    from cogrobot.registry import get_registry
 
     eps, _, _ = prepared
     config = load_config(sets=["data.normalize=clip", f"data.size={SIZE}", "data.workers=1"], types={"flow": "dis"})
-    prepare_dataset(eps, tmp_path / "out", config.data, config.flow, progress=False)
+    flow = get_registry().build("flow", config.flow.type, config.flow.params)  # as the CLI and a run build it
+    prepare_dataset(eps, tmp_path / "out", config.data, flow, progress=False)
     m = read_manifest(tmp_path / "out")
     assert m["normalizer"]["mode"] == "clip" and m["params"]["flow"] == {
         "type": "dis",
@@ -254,12 +274,34 @@ def test_per_clip_normaliser_and_run_config_sections(prepared, tmp_path):
 
 
 def test_missing_raft_weights_fail_before_any_work(prepared, tmp_path):
-    from cogrobot.core import ConfigError
+    """The CLI builds the estimator before prepare starts: a missing weights file is one line and writes nothing."""
+    from click.testing import CliRunner
+
+    from cogrobot.cli import main
 
     eps, _, _ = prepared
-    with pytest.raises(ConfigError, match="needs local weights"):
-        prepare_dataset(eps, tmp_path / "out", CFG, {"type": "raft-small"}, progress=False)
-    assert not list((tmp_path / "out").rglob("*.npz"))
+    res = CliRunner().invoke(
+        main, ["data", "prepare", str(eps), "--out", str(tmp_path / "out"), "--flow", "raft-small"]
+    )
+    assert res.exit_code == 2 and "needs local weights" in res.output
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(TypeError, match="takes a built FlowEstimator"):
+        _prepare(eps, tmp_path / "out", CFG, "dis", progress=False)
+
+
+def test_each_worker_thread_gets_its_own_estimator():
+    """The first thread uses the estimator given; every other builds a copy from its config alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from cogrobot.data.flow_stage import FlowStage
+
+    given = DISFlow({"preset": "fast"})
+    stage = FlowStage(given)
+    mine = stage.estimator()
+    with ThreadPoolExecutor(2) as pool:
+        others = list(pool.map(lambda _: stage.estimator(), range(2)))
+    assert mine is given and stage.estimator() is given  # the same thread asks again: the same one
+    assert all(o is not given and type(o) is DISFlow and o.config == given.config for o in others)
 
 
 def test_killed_prepare_resumes(prepared, tmp_path):
@@ -274,7 +316,8 @@ def test_killed_prepare_resumes(prepared, tmp_path):
     out = tmp_path / "out"
     code = (
         f"from cogrobot.data.prepare import prepare_dataset\n"
-        f"prepare_dataset({str(eps)!r}, {str(out)!r}, {CFG!r}, progress=False)\n"
+        f"from cogrobot.plugins.flow_opencv import DISFlow\n"
+        f"prepare_dataset({str(eps)!r}, {str(out)!r}, {CFG!r}, DISFlow(), progress=False)\n"
     )
 
     def finished_shards() -> int:  # shards renamed into place; not the hidden temp folders they are built in
@@ -300,7 +343,7 @@ def test_pwritev_writes_the_views_in_order(tmp_path, monkeypatch, mode):
     """Stage 2 writes clip frames straight from the shard's frames; short writes and systems without pwritev too."""
     import os
 
-    from cogrobot.data import workers
+    from cogrobot.data import write_stage
 
     views = [memoryview(np.full(n, i, np.uint8)).cast("B") for i, n in enumerate((5, 3, 7, 1), start=1)]
     if mode == "short":
@@ -312,7 +355,7 @@ def test_pwritev_writes_the_views_in_order(tmp_path, monkeypatch, mode):
     path.write_bytes(b"\0" * 20)
     fd = os.open(path, os.O_WRONLY)
     try:
-        workers._pwritev(fd, views, 2)
+        write_stage._pwritev(fd, views, 2)
     finally:
         os.close(fd)
     assert path.read_bytes() == b"\0\0" + b"".join(bytes(v) for v in views) + b"\0\0"
@@ -320,7 +363,7 @@ def test_pwritev_writes_the_views_in_order(tmp_path, monkeypatch, mode):
 
 def test_error_in_the_one_worker_helper_is_raised_and_leaves_no_shard(tmp_path, monkeypatch):
     """With one worker a helper thread writes each clip's shard rows; its failure fails the episode, cleanly."""
-    from cogrobot.data import workers
+    from cogrobot.data import flow_stage
 
     eps = _episodes(tmp_path / "eps", n=1)
     calls = []
@@ -331,7 +374,7 @@ def test_error_in_the_one_worker_helper_is_raised_and_leaves_no_shard(tmp_path, 
             raise OSError("disk full (simulated)")
         return 1.0
 
-    monkeypatch.setattr(workers, "motion_of", broken)
+    monkeypatch.setattr(flow_stage, "motion_of", broken)
     with pytest.raises(OSError, match="disk full"):
         prepare_dataset(eps, tmp_path / "out", {**CFG, "val_fraction": 0.0}, progress=False)
     assert not [p for p in (tmp_path / "out" / "work").iterdir() if not p.name.startswith(".")]  # no finished shard

@@ -18,6 +18,7 @@ import pytest
 from cogrobot.data.episodes import write_episode
 from cogrobot.data.prepare import prepare_dataset
 from cogrobot.data.synthetic import synthetic_episode
+from cogrobot.plugins.flow_opencv import DISFlow
 
 pytestmark = pytest.mark.slow
 COGROBOT = str(Path(sys.executable).with_name("cogrobot"))
@@ -53,7 +54,11 @@ def prepared(tmp_path_factory):
     for i in range(3):
         write_episode(root / "eps" / f"ep{i}.hdf5", synthetic_episode(steps=30, size=32, seed=i, instruction="go"))
     prepare_dataset(
-        root / "eps", root / "data", {"size": 16, "num_frames": 5, "workers": 1, "val_fraction": 0.34}, progress=False
+        root / "eps",
+        root / "data",
+        {"size": 16, "num_frames": 5, "workers": 1, "val_fraction": 0.34},
+        DISFlow(),
+        progress=False,
     )
     for run in ("ref", "killed", "ddp"):
         subprocess.run(

@@ -138,6 +138,7 @@ def inspect_cmd(path):
 def prepare_cmd(episodes, out, preset, size, workers, camera, strict, config):
     """Cut EPISODES into clips with flow videos under --out (reuses and resumes earlier work)."""
     from cogrobot.data.prepare import prepare_dataset
+    from cogrobot.registry import get_registry
 
     updates = {
         k: v for k, v in (("preset", preset), ("size", size), ("workers", workers), ("camera", camera)) if v is not None
@@ -149,7 +150,8 @@ def prepare_cmd(episodes, out, preset, size, workers, camera, strict, config):
     if strict:
         updates["strict"] = True
     cfg = config.data.model_validate({**config.data.model_dump(exclude_unset=True), **updates})
-    flow = config.flow.model_dump() if config.flow else "dis"
+    spec = config.flow
+    flow = get_registry().build("flow", spec.type, spec.params) if spec else get_registry().build("flow", "dis")
     s = prepare_dataset(episodes, out, cfg, flow)
     _bad_lines(s)
     verb = "reused" if s["reused"] else "prepared"

@@ -14,6 +14,8 @@ class FlowEstimator(Component, ABC):
     """Estimate the flow that carries each pixel of ``src`` to ``dst``.
 
     Flow is in pixels, (u, v) = (x, y) displacement, so ``dst[y + v, x + u] ~ src[y, x]``.
+    An estimator takes no deps: ``type(est)(est.config)`` builds an equal copy, which is how each
+    prepare worker thread gets its own (an instance may hold state that is not thread-safe).
     """
 
     kind = "flow"

@@ -23,6 +23,7 @@ import numpy as np
 
 from cogrobot.core.errors import DataError
 from cogrobot.core.types import Episode
+from cogrobot.data.frames import decode_frames
 from cogrobot.io import atomic_path
 
 SUFFIXES = (".hdf5", ".h5")
@@ -109,8 +110,6 @@ def read_episode(path: str | os.PathLike, camera: str | None = None) -> Episode:
     Raises :class:`DataError` naming the file for a missing, truncated or corrupt file, a missing key,
     frames and actions of different lengths, or NaN/inf values.
     """
-    from cogrobot.data.importers import decode_frames
-
     path = Path(path)
     with _open(path) as f:
         cams = _check_layout(f, path, camera)
@@ -134,8 +133,6 @@ def read_frames(
     the episode with its qpos, action and attributes (its images are a zero-stride stand-in of the
     camera's full shape: read them with :func:`read_episode`).
     """
-    from cogrobot.data.importers import decode_frames
-
     path = Path(path)
     with _open(path) as f:
         cams = _check_layout(f, path, camera)

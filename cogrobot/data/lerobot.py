@@ -24,6 +24,7 @@ import numpy as np
 
 from cogrobot.core.errors import DataError, choices
 from cogrobot.core.types import Episode
+from cogrobot.data.episodes import list_episodes, read_episode
 from cogrobot.io import write_json
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -192,8 +193,6 @@ def export_lerobot(
     episodes, out, camera: str | None = None, lossless: bool = True, robot_type: str | None = None
 ) -> dict:
     """Write our episode files (a folder or a list of paths) as one LeRobot v3.0 dataset folder ``out``."""
-    from cogrobot.data.episodes import list_episodes, read_episode
-
     pa, pq = _pa()
     paths = episodes if isinstance(episodes, (list, tuple)) else list_episodes(episodes)
     eps = [read_episode(p, camera=camera) for p in paths]

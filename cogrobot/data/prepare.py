@@ -14,7 +14,6 @@ output is untouched until the new one is complete.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import shutil
 import time
@@ -24,48 +23,26 @@ import numpy as np
 
 from cogrobot.config.data import DataConfig
 from cogrobot.core.errors import DataError
+from cogrobot.core.flow_estimator import FlowEstimator
 from cogrobot.data import store
 from cogrobot.data.clips import percentile_of_counts, split_episodes
 from cogrobot.data.episodes import list_episodes
-from cogrobot.data.workers import (
-    INPUT_HASH,
-    MAG_SCALE,
-    Workers,
-    allocate,
-    check_estimator,
-    flow_task,
-    input_hash,
-    shard_done,
-    shard_key,
-    write_task,
-)
+from cogrobot.data.flow_stage import FlowStage
+from cogrobot.data.hashing import INPUT_HASH, input_hash, json_digest
+from cogrobot.data.pool import Workers
+from cogrobot.data.shards import MAG_SCALE, SHARD_VERSION, allocate
+from cogrobot.data.write_stage import ROW_ARRAYS, WriteStage
 from cogrobot.io import write_json
 
-#: In every shard's name: a change of the shard layout never reuses old shards (v6: flow as magnitude + wheel
-#: index; v7: magnitude samples as uint16 codes).
-SHARD_VERSION = 7
 
-
-def _flow_spec(flow) -> dict:
-    """A flow spec (name, dict with 'type', or ComponentSpec) -> {'type': name, **resolved params}."""
-    from cogrobot.registry import get_registry
-
-    if hasattr(flow, "model_dump"):
-        flow = flow.model_dump()
-    spec = {"type": flow} if isinstance(flow, str) else dict(flow)
-    name = spec.pop("type")
-    cls = get_registry().get("flow", name)
-    return {"type": name, **cls.parse_config(spec).model_dump(mode="json")}
-
-
-def _flow_class(spec: dict):
-    from cogrobot.registry import get_registry
-
-    return get_registry().get("flow", spec["type"])
-
-
-def _digest(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
+def _flow_spec(flow: FlowEstimator) -> dict:
+    """What of the estimator enters the shard keys and the params hash: {'type': name, **its resolved config}."""
+    if not isinstance(flow, FlowEstimator):
+        raise TypeError(
+            f"prepare_dataset takes a built FlowEstimator, not {flow!r}: "
+            "build one with get_registry().build('flow', name, params)"
+        )
+    return {"type": flow.name, **flow.config.model_dump(mode="json")}
 
 
 def _file_hashes(paths: list[Path], threads: int, algo: str) -> list[str]:
@@ -103,7 +80,7 @@ def _select(cfg: DataConfig, good: list[str], results: dict, split_of: dict) -> 
 
     ``results``: stage 1's result per episode, with its shard's meta, the clips that pass the filter
     and the histogram of their magnitude samples (computed by the workers, see
-    :func:`~cogrobot.data.workers._kept`).
+    :func:`~cogrobot.data.flow_stage._kept`).
     """
     parts = {s: [] for s in store.SPLITS}
     counts, filtered = np.zeros(1 << 16, np.int64), {s: 0 for s in store.SPLITS}  # histogram of magnitude codes
@@ -207,7 +184,7 @@ def _content_hash(staging: Path, parts: dict, written: list[dict]) -> str:
         for name in store.ARRAYS:
             path = staging / split / f"{name}.npy"
             h.update(f"{split}/{name}:{len(rows)}:".encode())
-            if name in ("frames", "first_frame", "flow_video"):
+            if name in ROW_ARRAYS:
                 for d in rows:
                     h.update(bytes.fromhex(d["flow_video" if name == "flow_video" else "frames"]))
             else:
@@ -225,13 +202,17 @@ def _publish(out: Path, staging: Path, manifest: dict) -> None:
     write_json(out / "manifest.json", manifest)
 
 
-def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="dis", *, progress: bool = True) -> dict:
+def prepare_dataset(
+    episodes, out, data: DataConfig | dict | None, flow: FlowEstimator, *, progress: bool = True
+) -> dict:
     """Prepare ``episodes`` (a folder, a file or a list of files) into ``out``; return the summary dict.
 
-    ``data`` is the run config's ``data:`` section; ``flow`` a flow estimator name or spec
-    (``{"type": "dis", "preset": "fast"}``, or the run config's ``flow`` slot). Same inputs and
-    parameters as the existing manifest: nothing is recomputed (``summary["reused"]`` is True).
-    Raises DataError only with ``strict`` or when no episode at all is usable.
+    ``data`` is the run config's ``data:`` section (None: the defaults); ``flow`` a built flow
+    estimator, e.g. ``registry.build("flow", "dis", {})``: its name and resolved config enter the
+    shard keys and the params hash, and each worker thread uses a copy of it (see
+    :class:`~cogrobot.data.flow_stage.FlowStage`). Same inputs and parameters as the existing
+    manifest: nothing is recomputed (``summary["reused"]`` is True). Raises DataError only with
+    ``strict`` or when no episode at all is usable.
     """
     t0 = time.time()
     cfg = data if isinstance(data, DataConfig) else DataConfig.model_validate(data or {})
@@ -239,12 +220,12 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
     paths, names = _names(episodes)
     spec = _flow_spec(flow)
     params = {"data": cfg.model_dump(mode="json", exclude={"workers", "strict"}), "flow": spec}
-    params_hash, inputs, algo = _digest(params), {}, INPUT_HASH
+    params_hash, inputs, algo = json_digest(params), {}, INPUT_HASH
     if (out / "manifest.json").is_file():  # hash the files now, to know whether there is anything to do
         manifest = store.read_manifest(out)
         algo = manifest.get("inputs_algo", "sha256")  # what it was written with (sha256 before there was a choice)
         inputs = dict(zip(names, _file_hashes(paths, cfg.workers, algo)))
-        if manifest["params_hash"] == params_hash and manifest["inputs_hash"] == _digest(inputs):
+        if manifest["params_hash"] == params_hash and manifest["inputs_hash"] == json_digest(inputs):
             return {**manifest["summary"], "reused": True, "seconds": round(time.time() - t0, 3)}
         if algo != INPUT_HASH:  # something to do: the new work is hashed (and its shards named) the current way
             inputs, algo = {}, INPUT_HASH
@@ -270,8 +251,6 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
         )
     (out / "work").mkdir(parents=True, exist_ok=True)
     _remove_leftovers(out)
-    if not inputs or not all(shard_done(Path(t["work"]) / shard_key(t["input"], t["key"])) for t in tasks):
-        check_estimator(spec)  # a missing weights file fails now, in one line, not inside a worker
     counted = {"clips": 0, "bad": 0}
 
     def on_flow(res, bar):
@@ -282,8 +261,8 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
             raise DataError(res["error"])
 
     staging = out / f".staging-{os.getpid()}"
-    with Workers(cfg.workers, spec, processes=not _flow_class(spec).gil_free) as workers:
-        results = {r["name"]: r for r in workers.map(flow_task, tasks, "flow", progress, on_flow)}
+    with Workers(cfg.workers, processes=not flow.gil_free) as workers:
+        results = {r["name"]: r for r in workers.map(FlowStage(flow), tasks, "flow", progress, on_flow)}
         inputs = {n: results[n]["input"] for n in names}
         bad = [{"episode": n, "error": results[n]["error"]} for n in names if "error" in results[n]]
         good = [n for n in names if "shard" in results[n]]
@@ -291,7 +270,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
             raise DataError(f"{episodes}: no usable episode ({len(bad)} bad; first: {bad[0]['error'] if bad else '-'})")
         parts, filtered, max_mag = _select(cfg, good, results, split_of)
         write_tasks, counts = _allocate_splits(staging, cfg, parts, max_mag)
-        written = workers.map(write_task, write_tasks, "write", progress)
+        written = workers.map(WriteStage(), write_tasks, "write", progress)
     instructions = sorted({p["instruction"] for ps in parts.values() for p in ps})
     _write_index(staging, parts, {t: i for i, t in enumerate(instructions)})
     content_hash = _content_hash(staging, parts, written)
@@ -327,7 +306,7 @@ def prepare_dataset(episodes, out, data: DataConfig | dict | None = None, flow="
             "params_hash": params_hash,
             "inputs": inputs,
             "inputs_algo": algo,
-            "inputs_hash": _digest(inputs),
+            "inputs_hash": json_digest(inputs),
             "content_hash": content_hash,
             "normalizer": {"mode": cfg.normalize, "max_mag": max_mag, "gamma": cfg.flow_gamma},
             "instructions": instructions,

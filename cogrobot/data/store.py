@@ -19,7 +19,6 @@ and decodes no video. The manifest is written last, so a folder without one is n
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,33 +89,3 @@ def open_split(root: str | Path, split: str, mmap: bool = True) -> dict[str, np.
         except (OSError, ValueError) as exc:
             raise DataError(f"{folder / name}.npy: unreadable array: {exc}") from None
     return out
-
-
-def new_hash(algo: str, data=b""):
-    """A hash object of ``algo``: ``xxh3_128`` (xxhash), or any hashlib name (sha256, sha1, ...)."""
-    if algo == "xxh3_128":
-        import xxhash
-
-        return xxhash.xxh3_128(data)
-    return hashlib.new(algo, data)
-
-
-def xxh3_128(data=b""):
-    """An XXH3-128 hash object: prepare's digest of file and array bytes (~30 GB/s, 20x sha1).
-
-    Not a cryptographic hash: it detects accidental change (a different file or array), as rsync's
-    xxh128 file checksums do, which is all a cache key of one's own data needs; the manifest's
-    ``content_hash`` combining these digests is sha256.
-    """
-    return new_hash("xxh3_128", data)
-
-
-def hash_files(paths, algo: str = "sha256") -> str:
-    """``algo`` (``xxh3_128`` or a hashlib name) over the names and bytes of ``paths`` in order (streamed)."""
-    h = new_hash(algo)
-    for p in paths:
-        h.update(Path(p).name.encode())
-        with open(p, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
