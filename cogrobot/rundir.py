@@ -213,10 +213,14 @@ class RunDir:
             return None
         return checkpoint.load(self.training(task).model, registry, map_location=device).to(device).eval()
 
-    def load_video_models(self, registry, video_model: str = "auto", device: str = "cpu") -> VideoModels:
+    def load_video_models(
+        self, registry, video_model: str = "auto", device: str = "cpu", assembler=None
+    ) -> VideoModels:
         """The text encoder, text-to-flow and video generators of this run, and its flow normaliser.
 
         ``video_model``: ``flow-to-video``, ``sft`` or ``auto`` (flow-to-video when trained, else sft).
+        ``assembler``: the running run's, whose text encoder is used when the models trained with the same
+        one (so a run builds it once); otherwise it is built from the config the models trained with.
         """
         from cogrobot.assembler import Assembler
 
@@ -243,7 +247,8 @@ class RunDir:
                     f"{self.root}: text-to-flow and {video_task} were trained with different text encoders "
                     f"({config.text_encoder.type} vs {other.text_encoder.type}); retrain one of them"
                 )
-        encoder = Assembler(config, registry).text_encoder()
+        same = assembler is not None and assembler.config.text_encoder == config.text_encoder
+        encoder = (assembler if same else Assembler(config, registry)).text_encoder()
         normalizer = self.training(source).trained_data()["normalizer"]
         return VideoModels(encoder, flow, video, video_task, normalizer, config)
 

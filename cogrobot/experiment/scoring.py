@@ -30,12 +30,22 @@ def evenly_spaced(n_total: int, n: int) -> list[int]:
 
 
 def score_video_run(
-    run: RunDir, data_dir, registry, *, clips: int, seed: int, steps: int, eval_config=None, keep_samples: int = 0
+    run: RunDir,
+    data_dir,
+    registry,
+    *,
+    clips: int,
+    seed: int,
+    steps: int,
+    eval_config=None,
+    keep_samples: int = 0,
+    assembler=None,
 ) -> tuple[dict, dict, str]:
     """Generate ``clips`` evenly spaced validation clips of ``data_dir`` with ``run``'s models; score them.
 
     Clip i is planned with noise seed ``seed + i``. Returns the metrics dict, the first
     ``keep_samples`` clips' arrays (ids, text, gt, gt_flow, gen_flow, pred) and the video task.
+    ``assembler``: the running run's, whose text encoder is reused (see ``RunDir.load_video_models``).
     """
     from cogrobot.control.planner import VideoPlanner
     from cogrobot.eval.evaluate import VideoEvaluator
@@ -43,7 +53,7 @@ def score_video_run(
     val = PreparedDataset(data_dir, "val")
     if len(val) == 0:
         raise DataError(f"{data_dir}: the validation split has no clips; raise data.val_fraction or add episodes")
-    models = run.load_video_models(registry)
+    models = run.load_video_models(registry, assembler=assembler)
     if models.video is None:
         raise ConfigError(f"{run.root}: no video model (train/flow-to-video or train/sft) to score")
     planner = VideoPlanner(models.text_encoder, models.video, models.flow, steps=steps)

@@ -157,6 +157,7 @@ def stage_evaluate(ctx: RunContext, out: Path) -> dict:
         ctx.run,
         data_dir,
         ctx.registry,
+        assembler=ctx.assembler,
         clips=s.clips,
         seed=ctx.config.seed,
         steps=s.steps,
