@@ -137,6 +137,7 @@ def inspect_cmd(path):
 @config_options
 def prepare_cmd(episodes, out, preset, size, workers, camera, strict, config):
     """Cut EPISODES into clips with flow videos under --out (reuses and resumes earlier work)."""
+    from cogrobot.assembler import Assembler
     from cogrobot.data.prepare import prepare_dataset
     from cogrobot.registry import get_registry
 
@@ -150,8 +151,7 @@ def prepare_cmd(episodes, out, preset, size, workers, camera, strict, config):
     if strict:
         updates["strict"] = True
     cfg = config.data.model_validate({**config.data.model_dump(exclude_unset=True), **updates})
-    spec = config.flow
-    flow = get_registry().build("flow", spec.type, spec.params) if spec else get_registry().build("flow", "dis")
+    flow = Assembler(config, get_registry()).flow()
     s = prepare_dataset(episodes, out, cfg, flow)
     _bad_lines(s)
     verb = "reused" if s["reused"] else "prepared"
