@@ -79,9 +79,9 @@ def test_camera_motion_over_a_static_world_and_a_rotated_camera():
 
 def test_out_of_view_pixels_are_marked():
     depth, body, pose0 = _scene()
-    poses = np.stack([_pose(), _pose(t=(0.5, 0, 0))])[None]  # body 1 moves 7.5 px right
+    poses = np.stack([_pose(), _pose(t=(0.49, 0, 0))])[None]  # body 1 moves 7.35 px right
     ex = exact_flow(depth, body, K, np.eye(4), pose0, poses, np.eye(4)[None])
-    gone = (body == 1) & (XS + 7.5 >= W - 0.5)
+    gone = (body == 1) & (XS + 7.35 >= W - 0.5)
     np.testing.assert_array_equal(ex.out_of_view[0], gone)
     np.testing.assert_array_equal(ex.valid[0], ~gone)
     behind = exact_flow(
@@ -221,7 +221,8 @@ def test_clip_exact_flow_reads_the_clip_and_resizes_like_the_frames(tmp_path):
     assert len(several) == 2 and np.allclose(several[0][0], direct.flow, atol=1e-6)
 
 
-def test_lerobot_export_of_an_episode_with_geometry(tmp_path):
+def test_lerobot_export_and_aloha_import_of_an_episode_with_geometry(tmp_path):
+    from cogrobot.data.importers import import_episodes
     from cogrobot.data.lerobot import export_lerobot, iter_lerobot
 
     ep = synthetic_episode(steps=6, size=16, cameras=("top",))
@@ -229,3 +230,5 @@ def test_lerobot_export_of_an_episode_with_geometry(tmp_path):
     export_lerobot(tmp_path / "eps", tmp_path / "lr")
     (_, back), *_ = list(iter_lerobot(tmp_path / "lr"))
     np.testing.assert_array_equal(back.images["top"], ep.images["top"])
+    import_episodes(tmp_path / "eps", "aloha-hdf5", tmp_path / "imported", progress=False)
+    np.testing.assert_array_equal(read_episode(tmp_path / "imported/ep.hdf5").images["top"], ep.images["top"])

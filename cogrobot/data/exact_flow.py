@@ -116,10 +116,18 @@ def exact_flow(
         @ _inverse(np.asarray(pose0, np.float64)[used])[None]
         @ _homogeneous(np.asarray(camera0, np.float64))[None, None]
     )  # (N, U, 4, 4)
-    cam = np.empty((n, h * w, 3))
+    # pixels grouped by body (one sort), each group moved by its (N, 3, 4) matrices in float32
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.searchsorted(inverse[order], np.arange(len(used) + 1))
+    grouped = pts[order].astype(np.float32)
+    cam_sorted = np.empty((n, h * w, 3), np.float32)
+    rot = np.swapaxes(m[:, :, :3, :3], -1, -2).astype(np.float32)  # (N, U, 3, 3), transposed for row vectors
+    shift = m[:, :, None, :3, 3].astype(np.float32)  # (N, U, 1, 3)
     for j in range(len(used)):
-        sel = np.flatnonzero(inverse == j)
-        cam[:, sel] = np.einsum("nij,pj->npi", m[:, j, :3, :3], pts[sel]) + m[:, j, None, :3, 3]
+        a, b = bounds[j], bounds[j + 1]
+        np.add(np.matmul(grouped[a:b], rot[:, j]), shift[:, j], out=cam_sorted[:, a:b])
+    cam = np.empty_like(cam_sorted)
+    cam[:, order] = cam_sorted
     z = cam[..., 2]
     safe = np.where(z > 1e-9, z, 1.0)
     u = ks[:, 0, 0, None] * cam[..., 0] / safe + ks[:, 0, 2, None]
@@ -133,10 +141,9 @@ def exact_flow(
         x_lo = np.clip(np.floor(u), 0, wi - 1).astype(np.int64)
         y_lo = np.clip(np.floor(v), 0, hi - 1).astype(np.int64)
         x_hi, y_hi = np.minimum(x_lo + 1, wi - 1), np.minimum(y_lo + 1, hi - 1)
-        flat = d.reshape(n, -1)
-        far = np.maximum.reduce(
-            [np.take_along_axis(flat, yy * wi + xx, 1) for yy in (y_lo, y_hi) for xx in (x_lo, x_hi)]
-        )
+        flat = d.reshape(-1)
+        base = (np.arange(n) * (hi * wi))[:, None]
+        far = np.maximum.reduce([flat[base + yy * wi + xx] for yy in (y_lo, y_hi) for xx in (x_lo, x_hi)])
         occluded = ~out_of_view & (z > far + tol_abs + tol_rel * z)
     unknown_all = np.broadcast_to(unknown, out_of_view.shape)
     valid = ~(out_of_view | occluded | unknown_all)
