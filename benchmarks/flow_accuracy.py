@@ -227,19 +227,21 @@ def markdown(result: dict) -> str:
                 f"valid {ev['valid_fraction']:.1%} of pixels, moving {ev['moving_fraction']:.1%}\n"
             )
             lines.append(
-                "| flow | EPE valid (px) | EPE moving (px) | moving i=1 | i=4 | i=8 | i=16 "
+                "| flow | EPE valid (px) | EPE moving (px) | / mean motion | moving i=1 | i=4 | i=8 | i=16 "
                 "| photometric valid | photometric moving | ms/pair |"
             )
-            lines.append("|---|---|---|---|---|---|---|---|---|---|")
+            lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
+            motion = ev["estimators"]["zero"]["epe_moving"]  # zero flow's error = the mean |f| of moving pixels
             for name, s in ev["estimators"].items():
                 per = s["epe_moving_per_i"]
                 lines.append(
-                    f"| {name} | {s['epe_valid']:.3f} | {s['epe_moving']:.3f} | {_cell(per[0])} | {_cell(per[3])} "
+                    f"| {name} | {s['epe_valid']:.3f} | {s['epe_moving']:.3f} | {s['epe_moving'] / motion:.0%} "
+                    f"| {_cell(per[0])} | {_cell(per[3])} "
                     f"| {_cell(per[7])} | {_cell(per[15])} | {s['photo_valid']:.2f} | {s['photo_moving']:.2f} "
                     f"| {s['ms_per_pair'] if name not in ('zero', 'exact') else 0:.2f} |"
                 )
             for name, why in ev["unavailable"].items():
-                lines.append(f"| {name} | {why} | | | | | | | | |")
+                lines.append(f"| {name} | {why} | | | | | | | | | |")
     lines.append("\n**Recording cost** (geometry per step; files gzip level 4)\n")
     lines.append(
         "| task | px | steps | ms/step total | ms/step geometry | KB/step plain | KB/step with geometry | ratio |"

@@ -103,10 +103,14 @@ def test_occluded_pixels_are_marked_and_a_static_tilted_scene_has_none():
     card[8:24, 8:24] = True
     depth1 = np.where(card, 1.0, depth.astype(np.float64)).astype(np.float16)
     ex = exact_flow(depth, body, K, np.eye(4), pose0, pose0[None], np.eye(4)[None], depths=depth1[None])
-    inner = np.zeros_like(card)
-    inner[9:23, 9:23] = True  # the card's border pixels neighbour the plane: either answer is fair
-    assert ex.occluded[0][inner].all() and not ex.occluded[0][~card].any()
-    assert not ex.valid[0][inner].any()
+    # static pixels project onto their own pixel centre and are compared with that pixel alone,
+    # so the card's border pixels are hidden too, and the plane's pixels next to it are not
+    np.testing.assert_array_equal(ex.occluded[0], card)
+    np.testing.assert_array_equal(ex.valid[0], ~card)
+    # a point between pixel centres is compared with its four neighbours: across the card's edge it stays visible
+    shift = np.stack([_pose(), _pose(t=(0.5 * 2.0 / F, 0, 0))])  # half a pixel right
+    ex = exact_flow(depth, body, K, np.eye(4), pose0[:2], shift[None], np.eye(4)[None], depths=depth1[None])
+    assert ex.occluded[0][8:24, 9:23].all() and not ex.occluded[0][8:24, 23].any()
 
 
 def test_background_moves_with_the_world_and_bodiless_pixels_are_unknown():

@@ -15,7 +15,8 @@ is exact for a static camera. A pixel is flagged
 - ``occluded`` when its point is farther from camera i than every one of the four frame-i pixels
   around its projection by more than ``tol_abs + tol_rel * z`` (a point on a visible surface
   lies within the depths of its four neighbouring samples; only a closer surface in front puts
-  it behind all four); only when frame i's depth is given;
+  it behind all four; a point within 0.01 px of a pixel centre is compared with that pixel
+  alone); only when frame i's depth is given;
 - ``unknown`` when frame 0 drew something without a body there (body -2).
 
 ``valid`` is none of these. The flow of flagged pixels is still the geometric motion of their
@@ -62,6 +63,21 @@ def _homogeneous(pose: np.ndarray) -> np.ndarray:
     out[..., :3, :] = pose[..., :3, :]
     out[..., 3, 3] = 1
     return out
+
+
+def _around(c: np.ndarray, size: int, eps: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """The two sample indices around coordinate ``c`` (pixel centres at integers), clipped to the image.
+
+    A neighbour whose bilinear weight is under ``eps`` is replaced by the other one, so a point on
+    (or within ``eps`` of) a pixel centre is compared with that pixel alone, whichever side of the
+    centre rounding put it.
+    """
+    lo = np.floor(c)
+    frac = c - lo
+    lo = lo.astype(np.int64)
+    a = np.where(frac > 1 - eps, lo + 1, lo)
+    b = np.where(frac < eps, lo, lo + 1)
+    return np.clip(a, 0, size - 1), np.clip(b, 0, size - 1)
 
 
 def exact_flow(
@@ -138,9 +154,8 @@ def exact_flow(
     occluded = np.zeros_like(out_of_view)
     if depths is not None:
         d = np.asarray(depths, np.float32)
-        x_lo = np.clip(np.floor(u), 0, wi - 1).astype(np.int64)
-        y_lo = np.clip(np.floor(v), 0, hi - 1).astype(np.int64)
-        x_hi, y_hi = np.minimum(x_lo + 1, wi - 1), np.minimum(y_lo + 1, hi - 1)
+        x_lo, x_hi = _around(u, wi)
+        y_lo, y_hi = _around(v, hi)
         flat = d.reshape(-1)
         base = (np.arange(n) * (hi * wi))[:, None]
         far = np.maximum.reduce([flat[base + yy * wi + xx] for yy in (y_lo, y_hi) for xx in (x_lo, x_hi)])
