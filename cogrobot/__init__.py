@@ -2,8 +2,8 @@
 
 The library is layered; a module imports only from layers below its own (checked by ``lint-imports``,
 see docs/architecture.md), top to bottom: ``cli``/``testing`` -> ``experiment`` -> ``control`` ->
-``eval`` -> ``plugins`` -> ``policy`` -> ``train`` -> ``sim``/``teleop`` -> ``data``/``models``/
-``kinematics`` -> ``rundir`` -> ``assembler`` -> ``config``/``media`` -> ``registry``/``checkpoint``/
+``plugins`` -> ``policy`` -> ``train`` -> ``sim``/``teleop`` -> ``data``/``models``/``kinematics``/
+``eval`` -> ``rundir`` -> ``assembler`` -> ``config``/``media`` -> ``registry``/``checkpoint``/
 ``hookspecs`` -> ``io``/``nn`` -> ``core``.
 """
 
