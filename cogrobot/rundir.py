@@ -12,6 +12,7 @@ Layout (nothing else in cogrobot spells these names)::
         model/                   config.json + model.safetensors, the exported (EMA) weights
         checkpoints/             resumable training states
         log.jsonl, tb/           the loss curve (JSON lines, TensorBoard), summary.json
+        val.jsonl                held-out scores every train.eval_every steps (when the task has them)
         run.yaml                 the resolved run config it trained with
         data.json                the data it trained on (prepared dataset or episodes, normaliser)
         open_loop.json           (policy) open-loop action error of the final weights
@@ -60,6 +61,7 @@ class TrainDir:
     model = property(lambda self: self.root / "model", doc="The exported model: config.json + model.safetensors.")
     checkpoints = property(lambda self: self.root / "checkpoints", doc="Resumable training states.")
     log_file = property(lambda self: self.root / "log.jsonl", doc="One JSON record per logged step.")
+    val_file = property(lambda self: self.root / "val.jsonl", doc="Held-out scores, one record per evaluation.")
     summary_file = property(lambda self: self.root / "summary.json", doc="The final training summary.")
     tensorboard = property(lambda self: self.root / "tb", doc="TensorBoard event files.")
     config_file = property(lambda self: self.root / "run.yaml", doc="The resolved run config it trained with.")

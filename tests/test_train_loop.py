@@ -21,7 +21,7 @@ from torch import nn
 
 from cogrobot.config.train import TrainConfig
 from cogrobot.train.data import IndexedLoaderFactory, ShardedBatchSampler
-from cogrobot.train.loop import Trainer, TrainTask
+from cogrobot.train.loop import Trainer, TrainTask, Validation
 from cogrobot.train.state import flatten, list_checkpoints, read_checkpoint, unflatten
 
 HERE = Path(__file__).resolve()
@@ -154,6 +154,59 @@ def test_resume_in_process_continues_the_same_curve(tmp_path):
     Trainer(toy_task(), toy_config(steps=20), part, seed=3).fit()
     Trainer(toy_task(), toy_config(), part, seed=3, resume=True).fit()
     assert losses(part) == losses(full)
+
+
+def validated_task(scores: list[float] | None = None) -> TrainTask:
+    """The toy task scored on held-out points (MSE), or with a scripted sequence of ``scores``."""
+    task = toy_task()
+    held_out = toy_data(120)[96:]
+    x, y = torch.stack([d["x"] for d in held_out]), torch.stack([d["y"] for d in held_out])
+    calls = []
+
+    def score(model):
+        calls.append(model.training)
+        mse = float(nn.functional.mse_loss(model.net(x), y))
+        return {"mse": scores[len(calls) - 1] if scores else mse, "other": 1.0}
+
+    task.validation = Validation(score, "mse")
+    task.calls = calls
+    return task
+
+
+def val_rows(out: Path) -> list[dict]:
+    return [json.loads(ln) for ln in (out / "val.jsonl").read_text().splitlines()]
+
+
+def test_validation_scores_ema_weights_keeps_the_best_and_stops(tmp_path):
+    task = validated_task(scores=[3.0, 1.0, 2.0, 2.5, 0.5, 0.1])
+    summary = Trainer(task, toy_config(eval_every=5, patience=2, checkpoint_every=100), tmp_path, seed=3).fit()
+    # scored at steps 5, 10, 15, 20 in eval mode; 15 and 20 did not beat 10 twice in a row: stopped at 20
+    assert [r["step"] for r in val_rows(tmp_path)] == [5, 10, 15, 20] and task.calls == [False] * 4
+    assert summary["steps"] == 20 and summary["validation"]["best_step"] == 10 and summary["validation"]["stopped"]
+    assert task.model.training  # back in train mode after scoring
+    # the exported model holds the EMA weights of step 10: the same as a plain 10-step run exports
+    plain = tmp_path / "plain"
+    Trainer(toy_task(), toy_config(steps=10, checkpoint_every=100), plain, seed=3).fit()
+    a, b = (
+        load_file(str(tmp_path / "model" / "model.safetensors")),
+        load_file(str(plain / "model" / "model.safetensors")),
+    )
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # the losses are those of the same run without validation (scoring swaps the EMA weights in and back)
+    assert {k: v for k, v in losses(tmp_path).items() if k <= 10} == losses(plain)
+    # a resume of a stopped training trains no further
+    again = Trainer(validated_task(), toy_config(eval_every=5, patience=2, checkpoint_every=100), tmp_path, resume=True)
+    assert again.fit()["steps_this_run"] == 0
+
+
+def test_validation_survives_a_resume(tmp_path):
+    full = tmp_path / "full"
+    Trainer(validated_task(), toy_config(eval_every=5), full, seed=3).fit()
+    part = tmp_path / "part"
+    Trainer(validated_task(), toy_config(steps=20, eval_every=5), part, seed=3).fit()
+    Trainer(validated_task(), toy_config(eval_every=5), part, seed=3, resume=True).fit()
+    assert val_rows(part) == val_rows(full) and losses(part) == losses(full)
+    assert read_checkpoint(list_checkpoints(part / "checkpoints")[-1])["state"]["validation"]["best_step"] is not None
 
 
 def test_init_from_starts_from_another_runs_weights(tmp_path):

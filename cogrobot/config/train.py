@@ -67,6 +67,22 @@ class TrainConfig(BaseModel):
             "Checkpoint or model directory whose weights start this training (the paper's two-stage fine-tuning)."
         ),
     )
+    eval_every: int = Field(
+        0,
+        ge=0,
+        description=(
+            "Score the model (its EMA weights when EMA is on) on held-out data every N steps and at the end "
+            "(0: never). The scores go to val.jsonl; the best-scoring weights become the model."
+        ),
+    )
+    patience: int = Field(
+        0,
+        ge=0,
+        description=(
+            "With eval_every: stop once the held-out metric has not improved for this many evaluations in a row "
+            "(0: train all steps). Training to convergence: set steps high and let this stop it."
+        ),
+    )
     find_unused_parameters: bool = Field(False, description="Pass to DDP when some parameters get no gradient.")
     progress: bool = Field(True, description="Show a tqdm progress bar on rank 0.")
     per_task: dict[str, dict[str, Any]] = Field(

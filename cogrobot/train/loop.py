@@ -50,6 +50,21 @@ class LoaderFactory(Protocol):
 
 
 @dataclass
+class Validation:
+    """Held-out scoring of a training: ``score(model) -> {metric: value}``, called in eval mode without grad.
+
+    ``metric`` names the value that picks the best step and stops a training that no longer improves.
+    """
+
+    score: Callable[[nn.Module], dict[str, float]]
+    metric: str
+    lower_is_better: bool = True
+
+    def better(self, value: float, best: float | None) -> bool:
+        return best is None or (value < best if self.lower_is_better else value > best)
+
+
+@dataclass
 class TrainTask:
     """What the Trainer trains: any ``nn.Module`` with a loss on whatever batches the loader yields."""
 
@@ -58,6 +73,7 @@ class TrainTask:
     loss: Callable[[Any], torch.Tensor]  # batch (already on the device) -> scalar loss
     loader: LoaderFactory
     batch_size: int  # global batch size, for samples/s
+    validation: Validation | None = None  # scored every train.eval_every steps when given
 
 
 # ---------------------------------------------------------------------------------------- helpers
@@ -150,6 +166,20 @@ class EMA:
         for n in self.names:
             self.shadow[n].copy_(state[n].float())
 
+    @contextlib.contextmanager
+    def applied(self):
+        """Within the block the model holds the averaged weights; the trained ones come back after it."""
+        with torch.no_grad():
+            saved = {n: self.params[n].detach().clone() for n in self.names}
+            for n in self.names:
+                self.params[n].copy_(self.shadow[n].to(self.params[n].dtype))
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for n in self.names:
+                    self.params[n].copy_(saved[n])
+
 
 class _LossModule(nn.Module):
     """Wraps ``task.loss`` as ``forward`` so DDP sees the call and syncs the gradients of ``task.model``."""
@@ -190,16 +220,17 @@ class Trainer:
         self.is_main = self.rank == 0
 
     # ------------------------------------------------------------------ writing (rank 0)
-    def _jsonl(self, record: dict) -> None:
-        with open(self.dir.log_file, "a") as f:
+    def _jsonl(self, record: dict, path: Path | None = None) -> None:
+        with open(path or self.dir.log_file, "a") as f:
             f.write(json.dumps(record) + "\n")
 
     def _truncate_log(self, step: int) -> None:
         """Drop log records past ``step`` (written after the checkpoint a resume starts from)."""
-        path = self.dir.log_file
-        if path.is_file():
-            keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
-            path.write_text("".join(ln + "\n" for ln in keep))
+        for path in (self.dir.log_file, self.dir.val_file):
+            if path.is_file():
+                lines = path.read_text().splitlines()
+                keep = [ln for ln in lines if ln.strip() and json.loads(ln).get("step", 0) <= step]
+                path.write_text("".join(ln + "\n" for ln in keep))
 
     def _export(self, model: nn.Module, ema: EMA | None) -> Path:
         """Write the final weights (EMA when on) as the training's model, atomically (temp folder + rename)."""
@@ -225,6 +256,7 @@ class Trainer:
         opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas))
         sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_lambda(cfg.warmup_steps))
         step, epoch, pos = 0, 0, 0
+        self.val = {"best": None, "best_step": None, "since_best": 0, "stopped": False}
         found = ckpt.latest(self.dir.checkpoints) if self.resume else None
         if found is not None:
             data = ckpt.read_checkpoint(found, self.device)
@@ -233,7 +265,10 @@ class Trainer:
             sched.load_state_dict({**sched.state_dict(), **data["state"]["scheduler"]})
             step, epoch, pos = data["state"]["step"], data["state"]["epoch"], data["state"]["epoch_step"]
             ckpt.set_rng_state(data["state"]["rng"])
+            self.val.update(data["state"].get("validation") or {})
             self.log(f"[{task.name}] resumed from {found} (step {step})")
+            if self.val["stopped"]:
+                self.log(f"[{task.name}] it had stopped early at step {step}: its held-out metric no longer improved")
         elif self.init_from:
             counts = load_matching(model, ckpt.load_weights_for_init(self.init_from), str(self.init_from))
             self.log(
@@ -266,7 +301,7 @@ class Trainer:
         t_start, t_log, steps_since, loss_sum = time.perf_counter(), time.perf_counter(), 0, 0.0
         first_step, last_loss = step, float("nan")
         try:
-            while step < cfg.steps:
+            while step < cfg.steps and not self.val["stopped"]:
                 try:
                     batch = next(batches)
                 except StopIteration:
@@ -319,7 +354,9 @@ class Trainer:
                     t_log, steps_since, loss_sum = now, 0, 0.0
                 if bar is not None:
                     bar.update(1)
-                if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                if task.validation is not None and cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.steps):
+                    self._validate(step, model, ema, writer)
+                if step % cfg.checkpoint_every == 0 or step == cfg.steps or self.val["stopped"]:
                     self._checkpoint(step, model, opt, sched, ema, epoch, pos)
         finally:
             if bar is not None:
@@ -337,8 +374,12 @@ class Trainer:
             "global_batch": cfg.batch_size,
             "samples_per_s": (step - first_step) * cfg.batch_size / max(seconds, 1e-9),
         }
+        if self.val["best_step"] is not None:  # the model is the best-scoring weights, exported when they scored
+            summary["validation"] = {"metric": task.validation.metric, **self.val}
+            summary["model_dir"] = str(self.dir.model)
         if self.is_main:
-            summary["model_dir"] = str(self._export(model, ema))
+            if self.val["best_step"] is None:
+                summary["model_dir"] = str(self._export(model, ema))
             write_json(self.dir.summary_file, summary)
         if self.world > 1:
             torch.distributed.barrier()
@@ -353,6 +394,7 @@ class Trainer:
                 "world_size": self.world,
                 "task": self.task.name,
                 "config": self.config.model_dump(mode="json"),
+                "validation": self.val,
             }
             ckpt.write_checkpoint(
                 self.dir.checkpoints,
@@ -366,6 +408,36 @@ class Trainer:
             )
         if self.world > 1:
             torch.distributed.barrier()
+
+    def _validate(self, step: int, model: nn.Module, ema: EMA | None, writer) -> None:
+        """Score the model (EMA weights) on held-out data (rank 0), log it, export a new best, decide early stop."""
+        v, stop = self.task.validation, torch.zeros(1)
+        if self.is_main:
+            was_training = model.training
+            model.eval()
+            with ema.applied() if ema is not None else contextlib.nullcontext(), torch.no_grad():
+                scores = {k: float(x) for k, x in v.score(model).items()}
+            if v.metric not in scores:
+                raise ConfigError(f"[{self.task.name}] validation gave {sorted(scores)}, not its metric '{v.metric}'")
+            model.train(was_training)
+            self._jsonl({"step": step, **scores}, self.dir.val_file)
+            if writer is not None:
+                for k, x in scores.items():
+                    writer.add_scalar(f"{self.task.name}/val/{k}", x, step)
+            if v.better(scores[v.metric], self.val["best"]):
+                self.val.update(best=scores[v.metric], best_step=step, since_best=0)
+                self._export(model, ema)
+            else:
+                self.val["since_best"] += 1
+            best = f"best {self.val['best']:.4g} at step {self.val['best_step']}"
+            self.log(f"[{self.task.name}] step {step}: held-out {v.metric} {scores[v.metric]:.4g} ({best})")
+            stop[0] = float(bool(self.config.patience) and self.val["since_best"] >= self.config.patience)
+        if self.world > 1:
+            torch.distributed.broadcast(stop, 0)
+        if stop.item():
+            self.val["stopped"] = True
+            n = self.config.patience
+            self.log(f"[{self.task.name}] stopped at step {step}: no better {v.metric} in {n} evaluations")
 
     def _tensorboard(self, step: int):
         try:
