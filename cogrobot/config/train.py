@@ -75,6 +75,7 @@ class TrainConfig(BaseModel):
             "(0: never). The scores go to val.jsonl; the best-scoring weights become the model."
         ),
     )
+    eval_clips: int = Field(16, ge=1, description="Validation clips (evenly spaced) scored at each evaluation.")
     patience: int = Field(
         0,
         ge=0,

@@ -22,11 +22,7 @@ from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.data.dataset import PreparedDataset, to_uint8
 from cogrobot.data.store import load_normalizer
 from cogrobot.rundir import RunDir
-
-
-def evenly_spaced(n_total: int, n: int) -> list[int]:
-    """Up to ``n`` distinct indices of ``range(n_total)``, evenly spaced from the first to the last."""
-    return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, min(n, n_total))})
+from cogrobot.train.validation import clip_epe, evenly_spaced, flow_of, sample_clip
 
 
 def score_video_run(
@@ -122,16 +118,14 @@ def score_flow_run(
     for i in picked:
         it = ds[i]
         tokens, mask = encoder.encode([it["instruction"]])
-        g = torch.Generator().manual_seed(seed + i)  # one noise seed per clip
-        video = gen.sample(it["first_frame"][None], tokens, mask, steps=steps, generator=g)
-        mag = float(it["flow_max_mag"])
-        gt = torch.as_tensor(norm.decode(to_uint8(it["flow_video"][None]), mag))[None]
-        pred = torch.as_tensor(norm.decode(to_uint8(video), mag))[None]
-        epe.append(float(M.epe_per_clip(pred, gt)[0]))
-        zero.append(float(M.zero_flow_epe_per_clip(gt)[0]))
+        video = sample_clip(gen, it, tokens, mask, seed=seed + i, steps=steps)  # one noise seed per clip
+        mag, gt_video = float(it["flow_max_mag"]), it["flow_video"][None]
+        e, z = clip_epe(norm, video, gt_video, mag)
+        epe.append(e)
+        zero.append(z)
         with torch.no_grad():  # the autoencoder's own error on this flow video: no generator gets below it
-            rec = gen.decode(gen.encode(it["flow_video"][None])).clamp(-1, 1)
-        floor.append(float(M.epe_per_clip(torch.as_tensor(norm.decode(to_uint8(rec), mag))[None], gt)[0]))
+            rec = gen.decode(gen.encode(gt_video)).clamp(-1, 1)
+        floor.append(float(M.epe_per_clip(flow_of(norm, rec, mag), flow_of(norm, gt_video, mag))[0]))
         where.append((str(it["episode"]), int(it["start"])))
         if i in shown:
             panels.append((i, to_uint8(it["video"][None]), to_uint8(it["flow_video"][None]), to_uint8(video)))

@@ -136,7 +136,7 @@ def build_task(task: str, assembler: Assembler, run: RunDir, data_dir: str | Pat
         loader = IndexedLoaderFactory(
             ClipsAndFlows(clips), tcfg.batch_size, seed=config.seed, collate=_stack, num_workers=tcfg.num_workers
         )
-        return TrainTask(task, ae, ae.loss, loader, tcfg.batch_size)
+        return TrainTask(task, ae, ae.loss, loader, tcfg.batch_size, _validation(task, tcfg, data_dir, None, config))
     encoder = assembler.text_encoder()
     gen = task_generator(task, assembler, run)
     f, h, w = gen.video_shape
@@ -147,14 +147,25 @@ def build_task(task: str, assembler: Assembler, run: RunDir, data_dir: str | Pat
             f"'{config.generator.type}' is configured for ({f}, 3, {h}, {w}); set generator.frames/"
             "height/width to match data.num_frames/size"
         )
-    collate = VideoCollate(task, TextTable(encoder, clips.instructions))
+    table = TextTable(encoder, clips.instructions)
+    collate = VideoCollate(task, table)
     items = clips
     if tcfg.cache_latents and isinstance(gen, LatentVideoGenerator) and gen.autoencoder_frozen:
         items = _latent_clips(task, gen, clips, data_dir, run, progress=tcfg.progress)
     loader = IndexedLoaderFactory(
         items, tcfg.batch_size, seed=config.seed, collate=collate, num_workers=tcfg.num_workers
     )
-    return TrainTask(task, gen, gen.loss, loader, tcfg.batch_size)
+    return TrainTask(task, gen, gen.loss, loader, tcfg.batch_size, _validation(task, tcfg, data_dir, table, config))
+
+
+def _validation(task: str, tcfg, data_dir, table, config):
+    """The task's held-out score (see :mod:`cogrobot.train.validation`) when ``train.eval_every`` asks for one."""
+    from cogrobot.data.dataset import PreparedDataset
+    from cogrobot.train.validation import generator_validation
+
+    if not tcfg.eval_every:
+        return None
+    return generator_validation(task, PreparedDataset(data_dir, "val"), table, tcfg.eval_clips, config.seed)
 
 
 def _latent_clips(task: str, gen, clips, data_dir, run: RunDir, progress: bool = True) -> Dataset:

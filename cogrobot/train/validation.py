@@ -1,0 +1,101 @@
+"""Held-out scores of the generator trainings, on clips of the prepared dataset's validation split.
+
+What each task is scored by (the first name is the metric that picks the best step):
+
+==============  ===================================================================  =============
+task            score                                                                better
+==============  ===================================================================  =============
+autoencoder     ``psnr``: PSNR (dB) of the reconstructed RGB clips; ``psnr_flow``    higher
+text-to-flow    ``epe``: end-point error (px) of the generated flow; ``epe_zero``     lower
+flow-to-video   ``psnr``: PSNR (dB) of the clip generated from the ground-truth flow  higher
+sft             ``psnr``: PSNR (dB) of the clip generated from frame + text           higher
+==============  ===================================================================  =============
+
+Clip ``k`` of the chosen ones is sampled with noise seed ``seed + k``, so a score is a function of the
+weights alone. Frame 0 is the given condition and is not scored. The same per-clip functions score a
+trained run in :mod:`cogrobot.experiment.scoring`. The scored clips come from the validation episodes
+that the final evaluation also uses; closed-loop success is measured on fresh simulator seeds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from cogrobot.data.dataset import PreparedDataset, to_uint8
+from cogrobot.data.store import FlowNormalizer
+from cogrobot.eval import metrics as M
+from cogrobot.train.loop import Validation
+
+
+def evenly_spaced(n_total: int, n: int) -> list[int]:
+    """Up to ``n`` distinct indices of ``range(n_total)``, evenly spaced from the first to the last."""
+    return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, min(n, n_total))})
+
+
+def sample_clip(gen, item: dict, text, mask, *, seed: int, steps: int | None = None, condition=None):
+    """(1, F, 3, H, W) in [-1, 1]: ``gen``'s video for a dataset item, with noise seed ``seed``."""
+    g = torch.Generator().manual_seed(int(seed))
+    return gen.sample(item["first_frame"][None], text, mask, condition, steps=steps, generator=g)
+
+
+def flow_of(norm: FlowNormalizer, video: torch.Tensor, max_mag: float) -> torch.Tensor:
+    """A (1, F, 3, H, W) flow video in [-1, 1] -> (1, F - 1, H, W, 2) flow in pixels."""
+    return torch.as_tensor(norm.decode(to_uint8(video), max_mag))[None]
+
+
+def clip_epe(norm: FlowNormalizer, pred: torch.Tensor, target: torch.Tensor, max_mag: float) -> tuple[float, float]:
+    """(EPE of ``pred``, EPE of zero flow) in pixels, both flow videos (1, F, 3, H, W) in [-1, 1]."""
+    gt = flow_of(norm, target, max_mag)
+    return float(M.epe_per_clip(flow_of(norm, pred, max_mag), gt)[0]), float(M.zero_flow_epe_per_clip(gt)[0])
+
+
+def clip_psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
+    """PSNR (dB) over frames 1..F-1 of two (1, F, 3, H, W) clips in [-1, 1]."""
+    return float(M.psnr_per_clip((pred[:, 1:].clamp(-1, 1) + 1) / 2, (target[:, 1:] + 1) / 2)[0])
+
+
+def generator_validation(task: str, val: PreparedDataset, table, clips: int, seed: int) -> Validation | None:
+    """The held-out score of ``task`` on ``clips`` evenly spaced clips of ``val`` (None when it has none).
+
+    ``table`` is the task's text table (tokens and mask per instruction id; unused by the autoencoder).
+    """
+    if len(val) == 0 or clips <= 0:
+        return None
+    items = [val[i] for i in evenly_spaced(len(val), clips)]
+    norm = FlowNormalizer.from_dict(val.normalizer)
+
+    def text(item):
+        i = item["instruction_id"]
+        return table.tokens[i : i + 1], table.mask[i : i + 1]
+
+    if task == "autoencoder":
+
+        def score(ae):
+            rgb = [clip_psnr(ae.decode(ae.encode(it["video"][None])), it["video"][None]) for it in items]
+            flow = [clip_psnr(ae.decode(ae.encode(it["flow_video"][None])), it["flow_video"][None]) for it in items]
+            return {"psnr": float(np.mean(rgb)), "psnr_flow": float(np.mean(flow))}
+
+        return Validation(score, "psnr", lower_is_better=False)
+
+    if task == "text-to-flow":
+
+        def score(gen):
+            epe, zero = [], []
+            for k, it in enumerate(items):
+                video = sample_clip(gen, it, *text(it), seed=seed + k)
+                e, z = clip_epe(norm, video, it["flow_video"][None], float(it["flow_max_mag"]))
+                epe.append(e)
+                zero.append(z)
+            return {"epe": float(np.mean(epe)), "epe_zero": float(np.mean(zero))}
+
+        return Validation(score, "epe")
+
+    def score(gen):
+        psnr = []
+        for k, it in enumerate(items):
+            cond = it["flow_video"][None] if task == "flow-to-video" else None
+            psnr.append(clip_psnr(sample_clip(gen, it, *text(it), seed=seed + k, condition=cond), it["video"][None]))
+        return {"psnr": float(np.mean(psnr))}
+
+    return Validation(score, "psnr", lower_is_better=False)
