@@ -67,6 +67,21 @@ def _need(f, key: str, path: Path) -> np.ndarray:
         raise DataError(f"{path}: corrupt dataset '{key}': {exc}") from None
 
 
+def _episode(path: Path, f, images, qpos, action, instruction, embodiment, default_fps: float, fmt: str) -> Episode:
+    """The Episode of an imported file ``f`` (its fps attribute, else ``default_fps``), validated."""
+    ep = Episode(
+        images=images,
+        qpos=qpos,
+        action=action,
+        instruction=_instruction(f, instruction),
+        embodiment=embodiment,
+        fps=float(f.attrs.get("fps", default_fps)),
+        attrs={"source": str(path), "source_format": fmt},
+    )
+    ep.validate(str(path))
+    return ep
+
+
 def read_aloha(
     path: Path, camera: str | None = None, instruction: str | None = None, embodiment: str = "aloha"
 ) -> Episode:
@@ -75,19 +90,7 @@ def read_aloha(
         cams = _cameras(f, "observations/images", camera, path)
         qpos, action = _need(f, "observations/qpos", path), _need(f, "action", path)
         images = {c: decode_frames(f[f"observations/images/{c}"], f"{path}:{c}") for c in cams}
-        fps = float(f.attrs.get("fps", 50.0))
-        text = _instruction(f, instruction)
-    ep = Episode(
-        images=images,
-        qpos=qpos,
-        action=action,
-        instruction=text,
-        embodiment=embodiment,
-        fps=fps,
-        attrs={"source": str(path), "source_format": "aloha-hdf5"},
-    )
-    ep.validate(str(path))
-    return ep
+        return _episode(path, f, images, qpos, action, instruction, embodiment, 50.0, "aloha-hdf5")
 
 
 def read_robomind(
@@ -102,19 +105,7 @@ def read_robomind(
         else:
             action = np.concatenate([qpos[1:], qpos[-1:]], axis=0)
         images = {c: decode_frames(f[f"observations/rgb_images/{c}"], f"{path}:{c}") for c in cams}
-        fps = float(f.attrs.get("fps", 30.0))
-        text = _instruction(f, instruction)
-    ep = Episode(
-        images=images,
-        qpos=qpos,
-        action=action,
-        instruction=text,
-        embodiment=embodiment,
-        fps=fps,
-        attrs={"source": str(path), "source_format": "robomind-hdf5"},
-    )
-    ep.validate(str(path))
-    return ep
+        return _episode(path, f, images, qpos, action, instruction, embodiment, 30.0, "robomind-hdf5")
 
 
 def _hdf5_reader(read: Callable) -> Callable[..., Iterator[tuple[str, Episode | DataError]]]:
