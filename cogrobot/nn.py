@@ -77,7 +77,19 @@ class FiLMResBlock1d(nn.Module):
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * out_channels))
         self.skip = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)  # (B, C_out, 1) each
-        h = self.block1(x) * (1 + scale) + shift
+    def modulation(self, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """cond (N, D) -> FiLM (gain, shift), each (N, C_out, 1), with gain = 1 + scale.
+
+        It depends on the condition only: a caller that reuses a condition (the denoising steps of
+        one sample) can compute it once, for all of them in one batch, and call :meth:`modulated`.
+        """
+        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)  # (N, C_out, 1) each
+        return 1 + scale, shift
+
+    def modulated(self, x: torch.Tensor, gain: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """The block with a precomputed :meth:`modulation`: x (B, C_in, T) -> (B, C_out, T)."""
+        h = self.block1(x) * gain + shift
         return self.block2(h) + self.skip(x)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.modulated(x, *self.modulation(cond))

@@ -156,7 +156,7 @@ def test_nan_actions_raise_a_clear_error(monkeypatch):
     bad_state[0, 0, 0] = float("nan")
     with pytest.raises(NonFiniteActionError, match="inputs already contain NaN"):
         policy.predict(images, bad_state, goal)
-    monkeypatch.setattr(policy.denoiser, "forward", lambda x, t, c: torch.full_like(x, float("inf")))
+    monkeypatch.setattr(policy.denoiser, "denoise", lambda x, mods: torch.full_like(x, float("inf")))
     policy.config.clip_sample = False  # else clipping would hide the infinity
     policy.sample_scheduler.config["clip_sample"] = False
     with pytest.raises(NonFiniteActionError, match="inputs finite"):

@@ -7,6 +7,12 @@ downloaded: ``weights`` is a path to a safetensors file holding a ``resnet18`` s
 (channels / 16 groups, as Diffusion Policy does: batch statistics are unreliable for the small,
 correlated batches of robot data); loaded BatchNorm scales and shifts are copied into it and the
 running statistics are dropped.
+
+Speed, same numerics up to float rounding (``benchmarks/bench_policy.py`` measures it): activations
+run channels-last, and a convolution with at most ``GEMM_MAX_POSITIONS`` output positions (the last two
+stages at 64x64 frames, where a 3x3 filter bank of up to 9 MB meets a 4x4 or 2x2 map) is computed as one
+matrix product over the whole batch (:class:`BatchGemmConv2d`), which reads its weights once instead of
+once per image. The parameters and their state-dict names are torchvision's.
 """
 
 from __future__ import annotations
@@ -15,12 +21,15 @@ from pathlib import Path
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from cogrobot.core.errors import ConfigError
 
 FEATURE_DIM = 512
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+#: Convolutions with at most this many output positions (H_out * W_out) run as one batched matrix product.
+GEMM_MAX_POSITIONS = 16
 
 
 def _load_weights(model: nn.Module, path: str, field: str) -> None:
@@ -55,6 +64,49 @@ def _batchnorm_to_groupnorm(module: nn.Module) -> None:
             _batchnorm_to_groupnorm(child)
 
 
+class BatchGemmConv2d(nn.Conv2d):
+    """A ``Conv2d`` (zero padding, no groups or dilation) that computes small outputs as one matrix product.
+
+    (N, C, H, W) -> (N, C_out, H', W'). With at most ``GEMM_MAX_POSITIONS`` output positions the
+    convolution is im2col + ``W (C_out, C*k*k) @ cols (C*k*k, N*H'*W')``: one product over the batch,
+    where oneDNN and the native kernel loop over images and re-read the weights for each. Larger
+    outputs use ``Conv2d``'s own kernels.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, _, h, w = x.shape
+        (kh, kw), (sh, sw), (ph, pw) = self.kernel_size, self.stride, self.padding
+        ho, wo = (h + 2 * ph - kh) // sh + 1, (w + 2 * pw - kw) // sw + 1
+        if ho * wo > GEMM_MAX_POSITIONS:
+            return super().forward(x)
+        cols = F.unfold(x, (kh, kw), padding=(ph, pw), stride=(sh, sw))  # (N, C*kh*kw, H'*W')
+        cols = cols.transpose(0, 1).reshape(cols.shape[1], n * ho * wo)
+        out = self.weight.reshape(self.out_channels, -1) @ cols  # (C_out, N*H'*W')
+        if self.bias is not None:
+            out = out + self.bias[:, None]
+        return out.view(self.out_channels, n, ho, wo).transpose(0, 1)
+
+
+def _batch_gemm_convs(module: nn.Module) -> None:
+    """Swap every plain zero-padded ``Conv2d`` for a :class:`BatchGemmConv2d` holding the same parameters."""
+    for name, child in module.named_children():
+        plain = type(child) is nn.Conv2d and child.groups == 1 and child.dilation == (1, 1)
+        if plain and child.padding_mode == "zeros" and not isinstance(child.padding, str):
+            conv = BatchGemmConv2d(
+                child.in_channels,
+                child.out_channels,
+                child.kernel_size,
+                child.stride,
+                child.padding,
+                bias=child.bias is not None,
+                device="meta",
+            )
+            conv.weight, conv.bias = child.weight, child.bias
+            setattr(module, name, conv)
+        else:
+            _batch_gemm_convs(child)
+
+
 class ResNet18Encoder(nn.Module):
     """(N, 3, H, W) in [0, 1] -> (N, 512). Any H, W >= 32 works; the policy feeds its ``image_size``."""
 
@@ -67,10 +119,11 @@ class ResNet18Encoder(nn.Module):
             _load_weights(net, weights, field)
         if norm == "group":
             _batchnorm_to_groupnorm(net)
+        _batch_gemm_convs(net)
         net.fc = nn.Identity()
         self.net = net
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.net((images - self.mean) / self.std)
+        return self.net(((images - self.mean) / self.std).contiguous(memory_format=torch.channels_last))

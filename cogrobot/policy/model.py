@@ -266,7 +266,7 @@ class GoalDiffusionPolicy(GoalPolicy):
         return F.mse_loss(pred, target)
 
     # ------------------------------------------------------------------ inference
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict(
         self,
         images: torch.Tensor,
@@ -286,8 +286,13 @@ class GoalDiffusionPolicy(GoalPolicy):
         ).to(cond.device)
         sched = self.sample_scheduler
         sched.set_timesteps(self.config.inference_steps, device=cond.device)
-        for t in sched.timesteps:
-            x = sched.step(self.denoiser(x, t.expand(b), cond), t, x, generator=generator).prev_sample
+        steps = sched.timesteps
+        # The FiLM parameters depend on (t, c) only: those of every step, in one batch of len(steps) * B rows.
+        mods = self.denoiser.modulations(steps.repeat_interleave(b), cond.repeat(len(steps), 1))
+        for i, t in enumerate(steps):
+            rows = slice(i * b, (i + 1) * b)
+            eps = self.denoiser.denoise(x, [(gain[rows], shift[rows]) for gain, shift in mods])
+            x = sched.step(eps, t, x, generator=generator).prev_sample
         actions = self.action_norm.unnormalize(x)
         if not torch.isfinite(actions).all():
             bad = (~torch.isfinite(actions)).sum().item()

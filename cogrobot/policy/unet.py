@@ -4,6 +4,11 @@ Shapes: noisy actions x (B, Ta, Da), diffusion step t (B,), condition c (B, Dc) 
 Time is the convolution axis and action dimensions are channels, as in Diffusion Policy
 (Chi et al. 2023). Every residual block is conditioned (FiLM) on [step embedding | c].
 With ``len(dims) = L`` the chunk is halved L-1 times, so Ta must be divisible by 2**(L-1).
+
+The FiLM parameters of every block depend on (t, c) only, not on x: :meth:`TemporalUnet1d.modulations`
+computes them, :meth:`TemporalUnet1d.denoise` applies the network with them. ``forward`` is the two in a
+row; a sampler whose condition is fixed over its denoising steps computes the modulations of all steps
+in one batch and calls ``denoise`` per step (``GoalDiffusionPolicy.predict`` does).
 """
 
 from __future__ import annotations
@@ -47,19 +52,33 @@ class TemporalUnet1d(nn.Module):
             self.up.append(nn.ModuleList([res(2 * cin, cout), res(cout, cout), upsample]))
         self.head = nn.Sequential(Conv1dBlock(dims[0], dims[0], kernel_size, groups), nn.Conv1d(dims[0], action_dim, 1))
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        if t.ndim == 0:
-            t = t.expand(x.shape[0])
-        film = torch.cat([self.step_mlp(sincos(t.to(x.device), self.step_dim)), cond], dim=-1)  # (B, Dt + Dc)
+    def res_blocks(self) -> list[FiLMResBlock1d]:
+        """The FiLM residual blocks in the order :meth:`denoise` applies them."""
+        down, up = [b for lv in self.down for b in lv[:2]], [b for lv in self.up for b in lv[:2]]
+        return down + list(self.mid) + up
+
+    def modulations(self, t: torch.Tensor, cond: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Steps t (N,) and conditions c (N, Dc) -> each res block's FiLM (gain, shift), (N, C, 1) each."""
+        film = torch.cat([self.step_mlp(sincos(t.to(cond.device), self.step_dim)), cond], dim=-1)  # (N, Dt + Dc)
+        return [block.modulation(film) for block in self.res_blocks()]
+
+    def denoise(self, x: torch.Tensor, mods: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """Noisy actions x (B, Ta, Da) with :meth:`modulations` of B rows -> (B, Ta, Da)."""
+        films = iter(mods)
         h = x.transpose(1, 2)  # (B, Da, Ta)
         skips = []
         for block1, block2, downsample in self.down:
-            h = block2(block1(h, film), film)
+            h = block2.modulated(block1.modulated(h, *next(films)), *next(films))
             skips.append(h)
             h = downsample(h)  # (B, C, Ta / 2^level)
         for block in self.mid:
-            h = block(h, film)
+            h = block.modulated(h, *next(films))
         for block1, block2, upsample in self.up:
             h = torch.cat([h, skips.pop()], dim=1)  # the skip of the same resolution (the finest one is unused)
-            h = upsample(block2(block1(h, film), film))
+            h = upsample(block2.modulated(block1.modulated(h, *next(films)), *next(films)))
         return self.head(h).transpose(1, 2)  # (B, Ta, Da)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        if t.ndim == 0:
+            t = t.expand(x.shape[0])
+        return self.denoise(x, self.modulations(t.to(x.device), cond))
