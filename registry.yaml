@@ -15,6 +15,20 @@ plugins:
       default: 1
       description: OpenCV threads (0 = OpenCV's default).
 - kind: flow
+  name: exact
+  module: cogrobot.plugins.flow_exact
+  class: ExactFlow
+  version: 0.1.0
+  config:
+    tol_abs:
+      type: float
+      default: 0.003
+      description: 'Occlusion test: absolute depth tolerance, metres.'
+    tol_rel:
+      type: float
+      default: 0.005
+      description: 'Occlusion test: depth tolerance as a fraction of depth.'
+- kind: flow
   name: farneback
   module: cogrobot.plugins.flow_opencv
   class: FarnebackFlow

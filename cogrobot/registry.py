@@ -32,6 +32,7 @@ BUILTIN_MODULES: tuple[str, ...] = (
     "cogrobot.plugins.embodiment_realman",
     "cogrobot.plugins.flow_opencv",
     "cogrobot.plugins.flow_raft",
+    "cogrobot.plugins.flow_exact",
     "cogrobot.plugins.sim_robosuite",
     "cogrobot.plugins.sim_aloha",
     "cogrobot.plugins.embodiments",

@@ -7,7 +7,7 @@ from cogrobot.core.component import Component, ComponentConfig
 from cogrobot.core.embodiment import Embodiment
 from cogrobot.core.errors import CogrobotError, ConfigError, DataError, PluginError
 from cogrobot.core.flow_conditioner import FlowConditioner
-from cogrobot.core.flow_estimator import FlowEstimator
+from cogrobot.core.flow_estimator import EpisodeFrames, FlowEstimator
 from cogrobot.core.goal_policy import GoalPolicy, PolicyBatch
 from cogrobot.core.simulator import Expert, Observation, Simulator
 from cogrobot.core.text_encoder import TextEncoder
@@ -31,6 +31,7 @@ __all__ = [
     "DataError",
     "Embodiment",
     "Episode",
+    "EpisodeFrames",
     "Expert",
     "FlowConditioner",
     "FlowEstimator",

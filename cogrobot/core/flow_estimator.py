@@ -1,13 +1,31 @@
-"""FlowEstimator: dense optical flow between frame pairs, used for the ground-truth flow f_{0->i}."""
+"""FlowEstimator: dense optical flow between frame pairs, used for the ground-truth flow f_{0->i}.
+
+A flow source may instead read what an episode file records about its scene (``from_geometry``: the
+``exact`` plugin computes f_{0->i} from recorded depth, body poses and cameras); prepare asks every
+source the same question, :meth:`FlowEstimator.clips_from_episode`.
+"""
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from cogrobot.core.component import Component
+
+
+@dataclass(frozen=True)
+class EpisodeFrames:
+    """Where a prepare worker's frames come from: the episode file, its camera, the episode step of each
+    loaded frame (T,), and the square size the frames were resized to (flow must come at that size)."""
+
+    path: str
+    camera: str | None
+    steps: np.ndarray
+    size: int
 
 
 class FlowEstimator(Component, ABC):
@@ -23,6 +41,8 @@ class FlowEstimator(Component, ABC):
     #: True when estimating runs almost entirely without the GIL (OpenCV's estimators): prepare then
     #: runs its workers as threads of one process; otherwise (many small torch ops) as processes.
     gil_free: bool = False
+    #: True for a source that reads the scene geometry an episode file records instead of the pixels.
+    from_geometry: ClassVar[bool] = False
 
     def __init__(self, config=None):
         self.config = self.parse_config(config)
@@ -45,3 +65,11 @@ class FlowEstimator(Component, ABC):
         """
         for idx in clips:
             yield self.from_first(frames[idx])
+
+    def clips_from_episode(
+        self, frames: np.ndarray, clips: Iterable[np.ndarray], episode: EpisodeFrames
+    ) -> Iterator[np.ndarray]:
+        """What prepare calls per episode: for each (F,) index array into ``frames`` (T, S, S, 3), the clip's
+        (F-1, S, S, 2) flow f_{0->i}. An estimator works on the frames (:meth:`clips_from_first`); a
+        ``from_geometry`` source reads ``episode``'s file at ``episode.steps[idx]`` instead."""
+        return self.clips_from_first(frames, clips)

@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from cogrobot.core.errors import DataError
-from cogrobot.core.flow_estimator import FlowEstimator
+from cogrobot.core.flow_estimator import EpisodeFrames, FlowEstimator
 from cogrobot.data.clips import check_length, clip_indices, clip_starts, clip_steps, motion_of, resize_frames
 from cogrobot.data.episodes import read_frames
+from cogrobot.data.geometry import require_geometry
 from cogrobot.data.hashing import INPUT_HASH, ROW_HASH, input_hash
 from cogrobot.data.pool import Stage
 from cogrobot.data.shards import (
@@ -81,6 +82,8 @@ class FlowStage(Stage):
 
         try:
             frames, ep = read_frames(task["path"], cfg["camera"], wanted)  # one camera, the clips' steps only
+            if self.flow.from_geometry:
+                require_geometry(task["path"], ep.cameras[0], f"flow '{self.flow.name}'")
         except DataError as exc:
             return {"name": task["name"], "input": inp, "error": str(exc)}
         frames = resize_frames(frames, cfg["size"])
@@ -125,7 +128,8 @@ class FlowStage(Stage):
             npy_header(fm, shape, np.uint16)
             npy_header(fw, shape, np.uint16)
             try:
-                for flow in self.estimator().clips_from_first(frames, clips):
+                source = EpisodeFrames(task["path"], ep.cameras[0], np.asarray(steps), s)  # the camera the frames show
+                for flow in self.estimator().clips_from_episode(frames, clips, source):
                     mag, wheel = flow_polar(flow)  # (F - 1, S, S) each
                     if post is None:
                         after(mag, wheel)

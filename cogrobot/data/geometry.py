@@ -97,6 +97,17 @@ def has_geometry(path: str | os.PathLike, camera: str | None = None) -> bool:
         raise DataError(f"{path}: not a readable HDF5 file: {exc}") from None
 
 
+def require_geometry(path: str | os.PathLike, camera: str, who: str) -> None:
+    """A one-line DataError when ``path`` holds no geometry for ``camera`` (``who`` needs it, e.g. flow 'exact')."""
+    if has_geometry(path, camera):
+        return
+    cams = geometry_cameras(path) if has_geometry(path) else []
+    which = f" for camera '{camera}' (cameras with geometry: {', '.join(cams)})" if cams else ""
+    raise DataError(
+        f"{path}: {who} needs the scene geometry{which}; record the demonstrations with `cogrobot sim demos --geometry`"
+    )
+
+
 def geometry_cameras(path: str | os.PathLike) -> list[str]:
     """Cameras with stored geometry, in file order ([] for an episode without it)."""
     import h5py

@@ -54,3 +54,30 @@ def synthetic_episode(
         embodiment="aloha",
         fps=50.0,
     )
+
+
+def synthetic_geometry(steps: int = 6, size: int = 16, seed: int = 0, camera: str = "top"):
+    """Stored geometry with known motion: a world plane 1.5 m away and body 1, a square 1.2 m away, moving
+    right 0.02 m a step (f = 15 px, so ``15 * 0.02 * t / 1.2`` px at step t), seen by a fixed camera."""
+    from cogrobot.core.types import EpisodeGeometry
+
+    rng = np.random.default_rng(seed)
+    f = 15.0
+    k = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1]])
+    body = np.zeros((steps, size, size), np.int16)
+    depth = np.full((steps, size, size), 1.5, np.float32)
+    pose = np.tile(np.eye(3, 4), (steps, 2, 1, 1))
+    for t in range(steps):
+        x0 = 4 + int(round(f * 0.02 * t / 1.2))
+        body[t, 4:10, x0 : x0 + 5] = 1
+        depth[t][body[t] == 1] = 1.2
+        pose[t, 1, 0, 3] = 0.02 * t
+    depth += rng.uniform(0, 1e-4, depth.shape).astype(np.float32)
+    return EpisodeGeometry(
+        depth={camera: depth},
+        body={camera: body},
+        intrinsics={camera: k},
+        extrinsics={camera: np.tile(np.eye(4), (steps, 1, 1))},
+        body_pose=pose,
+        body_names=("world", "cube"),
+    )

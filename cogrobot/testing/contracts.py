@@ -86,6 +86,8 @@ def _seeded(fn: Callable[[], Any]) -> Any:
 
 def check_flow(name: str, registry: Registry) -> None:
     est = build_for_test("flow", name, registry)
+    if est.from_geometry:
+        return _check_geometry_flow(est, registry)
     rng = np.random.default_rng(0)
     src = rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)
     dst = np.roll(src, 1, axis=2)
@@ -96,6 +98,27 @@ def check_flow(name: str, registry: Registry) -> None:
     clip = np.concatenate([src[:1], dst[:1], src[1:]])
     assert est.from_first(clip).shape == (2, 32, 32, 2)
     check_common(est, registry, lambda e: e.estimate(src, dst))
+
+
+def _check_geometry_flow(est, registry: Registry) -> None:
+    """A ``from_geometry`` source on a synthetic episode with stored geometry (a square moving right)."""
+    from cogrobot.core import EpisodeFrames
+    from cogrobot.data.geometry import write_episode_with_geometry
+    from cogrobot.data.synthetic import synthetic_episode, synthetic_geometry
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "ep.hdf5"
+        ep = synthetic_episode(steps=6, size=16, cameras=("top",))
+        write_episode_with_geometry(path, ep, synthetic_geometry(steps=6, size=16))
+        frames, steps = ep.images["top"][::2], np.arange(0, 6, 2)
+        source = EpisodeFrames(str(path), "top", steps, 16)
+        flows = list(est.clips_from_episode(frames, [np.array([0, 1, 2]), np.array([1, 2])], source))
+        assert [f.shape for f in flows] == [(2, 16, 16, 2), (1, 16, 16, 2)], f"{est.name}: shapes"
+        assert all(f.dtype == np.float32 and np.isfinite(f).all() for f in flows)
+        assert flows[0][0, 6, 6, 0] > 0.1 and abs(flows[0][0, 1, 1]).max() < 1e-3, f"{est.name}: the square moves right"
+        again = list(est.clips_from_episode(frames, [np.array([0, 1, 2])], source))
+        _assert_close(flows[0], again[0], f"{est.name}: two calls on the same episode")
+    check_common(est, registry, lambda e: np.zeros(1))
 
 
 def check_text_encoder(name: str, registry: Registry) -> None:
