@@ -10,24 +10,9 @@ from cogrobot.data.episodes import write_episode
 from cogrobot.data.synthetic import synthetic_episode
 from cogrobot.experiment.ablate import aggregate, markdown, parse_over, variants
 
-TINY = {
-    "flow": {"type": "dis"},
-    "text_encoder": {"type": "minilm"},
-    "generator": {"type": "dit-small", "size": "tiny"},
-    "data": {"val_fraction": 0.25, "min_motion": 0.0},
-    "train": {
-        "steps": 2,
-        "batch_size": 2,
-        "log_every": 1,
-        "checkpoint_every": 2,
-        "progress": False,
-        "per_task": {"autoencoder": {"steps": 2}},
-    },
-    "sampling": {"clips": 2, "steps": 2, "report_samples": 1},
-}
 
-
-def make_config(tmp_path, **extra):
+def make_config(tmp_path, tiny, **extra):
+    """A tiny run config for ``cogrobot run`` over four synthetic episodes."""
     folder = tmp_path / "episodes"
     for i in range(4):
         ep = synthetic_episode(steps=56, velocity=(1.0 + i / 4, 0.5), seed=i, instruction=f"move block {i % 2}")
@@ -35,7 +20,12 @@ def make_config(tmp_path, **extra):
     cfg = {
         "name": "synthetic",
         "output_dir": str(tmp_path / "runs"),
-        **TINY,
+        "flow": tiny.section("flow", "dis"),
+        "text_encoder": tiny.section("text_encoder", "minilm"),
+        "generator": tiny.section("generator", "dit-small"),
+        "data": {**tiny.data_section(), "val_fraction": 0.25, "min_motion": 0.0},
+        "train": {**tiny.train_settings, "batch_size": 2, "per_task": {"autoencoder": {"steps": 2}}},
+        "sampling": {"clips": 2, "steps": 2, "report_samples": 1},
         "episodes": {"source": "folder", "path": str(folder)},
         **extra,
     }
@@ -44,8 +34,8 @@ def make_config(tmp_path, **extra):
     return path
 
 
-def test_run_end_to_end_then_reuse(tmp_path):
-    config = make_config(tmp_path, conditioner={"type": "concat"})
+def test_run_end_to_end_then_reuse(tmp_path, tiny):
+    config = make_config(tmp_path, tiny, conditioner={"type": "concat"})
     run_dir = tmp_path / "run"
     r = CliRunner().invoke(main, ["run", "--config", str(config), "--run-dir", str(run_dir)], catch_exceptions=False)
     assert r.exit_code == 0, r.output
@@ -61,8 +51,8 @@ def test_run_end_to_end_then_reuse(tmp_path):
     assert again.exit_code == 0 and "running" not in again.output, again.output
 
 
-def test_ablation_table_over_conditioners(tmp_path):
-    config = make_config(tmp_path)
+def test_ablation_table_over_conditioners(tmp_path, tiny):
+    config = make_config(tmp_path, tiny)
     out = tmp_path / "abl"
     r = CliRunner().invoke(
         main, ["ablate", str(config), "--over", "conditioner=none,concat", "--out", str(out)], catch_exceptions=False

@@ -5,6 +5,8 @@ import copy
 import pytest
 import torch
 
+from cogrobot.assembler import build_generator
+from cogrobot.config import ComponentSpec
 from cogrobot.core import VideoBatch
 from cogrobot.core.errors import ConfigError
 from cogrobot.models.cogvideox import TINY_TRANSFORMER, TINY_VAE, widen_patch_embed
@@ -45,12 +47,9 @@ def test_widening_keeps_the_pretrained_output(pretrained_in):
 
 
 def build(cond_name="concat", **params):
-    cls = REG.get("generator", "cogvideox")
-    cfg = cls.parse_config({**cls.test_params, **params})
-    lc, cd = cls.conditioner_dims(cfg)
-    torch.manual_seed(0)
-    cond = REG.build("conditioner", cond_name, latent_channels=lc, context_dim=cd)
-    return cls(cfg, conditioner=cond, text_dim=TINY_TRANSFORMER["text_embed_dim"])
+    """cogvideox at its test sizes with ``params`` changed, wired to ``cond_name`` as the assembler wires it."""
+    spec = ComponentSpec(type="cogvideox", params={**REG.get("generator", "cogvideox").test_params, **params})
+    return build_generator(REG, spec, ComponentSpec(type=cond_name), TINY_TRANSFORMER["text_embed_dim"], seed=0)
 
 
 def test_flow_has_no_effect_at_step_zero():

@@ -3,6 +3,8 @@
 import pytest
 import torch
 
+from cogrobot.assembler import build_generator
+from cogrobot.config import ComponentSpec
 from cogrobot.core import VideoBatch
 from cogrobot.registry import get_registry
 
@@ -12,12 +14,9 @@ TEXT_DIM = 8
 
 
 def build(gen_name: str, cond_name: str, seed: int = 0, **params):
-    cls = REG.get("generator", gen_name)
-    cfg = cls.parse_config({**cls.test_params, **params})
-    lc, cd = cls.conditioner_dims(cfg)
-    torch.manual_seed(seed)
-    cond = REG.build("conditioner", cond_name, latent_channels=lc, context_dim=cd)
-    return cls(cfg, conditioner=cond, text_dim=TEXT_DIM)
+    """``gen_name`` at its test sizes with ``params`` changed, wired to ``cond_name`` as the assembler wires it."""
+    spec = ComponentSpec(type=gen_name, params={**REG.get("generator", gen_name).test_params, **params})
+    return build_generator(REG, spec, ComponentSpec(type=cond_name), TEXT_DIM, seed=seed)
 
 
 def batch_for(gen, b: int = 2, seed: int = 0) -> VideoBatch:

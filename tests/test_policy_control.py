@@ -12,15 +12,6 @@ from cogrobot.policy.model import TINY, NonFiniteActionError
 from cogrobot.registry import get_registry
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """On a shared 2-core machine one torch thread is several times faster than two."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def policy():
     torch.manual_seed(0)

@@ -10,15 +10,6 @@ from cogrobot.core import DataError, Episode, PolicyBatch
 from cogrobot.policy.data import PolicyDataset, collate, dataset_for, resize_frames
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """On a shared 2-core machine one torch thread is several times faster than two."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def episode(steps: int, seed: int = 0, h: int = 24, w: int = 40, da: int = 3, ds: int = 4) -> Episode:
     """Frame t is filled with the value t (so a resized frame still says which step it came from)."""
     frames = np.broadcast_to(np.arange(steps, dtype=np.uint8)[:, None, None, None] * 5, (steps, h, w, 3)).copy()

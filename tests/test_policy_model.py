@@ -33,15 +33,6 @@ def predict(policy, images, state, goal, seed: int = 3):
     return policy.predict(images, state, goal, generator=torch.Generator().manual_seed(seed))
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """On a shared 2-core machine one torch thread is several times faster than two."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def goal_policy():
     return build("goal-diffusion").eval()

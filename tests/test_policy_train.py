@@ -22,40 +22,14 @@ from cogrobot.registry import get_registry
 from cogrobot.rundir import load_policy
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """On a shared 2-core machine one torch thread is several times faster than two."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def tiny_sets(name: str) -> list[str]:
-    args = ["--policy", name]
-    for key, value in TINY.items():
-        args += ["--set", f"policy.{key}={json.dumps(value)}"]
-    return args + [
-        "--set",
-        "train.batch_size=4",
-        "--set",
-        "train.log_every=1",
-        "--set",
-        "train.warmup_steps=0",
-        "--set",
-        "train.checkpoint_every=2",
-        "--set",
-        "train.progress=false",
-    ]
-
-
-def test_train_policy_writes_a_loadable_model_and_resumes(tmp_path):
+def test_train_policy_writes_a_loadable_model_and_resumes(tmp_path, tiny):
     episodes = tmp_path / "episodes"
     eps = [synthetic_episode(12, size=24, seed=i, dim=6) for i in range(2)]
     for i, ep in enumerate(eps):
         write_episode(episodes / f"ep{i}.hdf5", ep)
     run = tmp_path / "run"
-    args = ["train", "policy", "--episodes", str(episodes), "--run-dir", str(run), *tiny_sets("goal-diffusion")]
+    args = ["train", "policy", "--episodes", str(episodes), "--run-dir", str(run)]
+    args += tiny.args("train.warmup_steps=0", policy="goal-diffusion")
     result = CliRunner().invoke(main, [*args, "--steps", "2"])
     assert result.exit_code == 0, result.output
     out = run / "train" / "policy"
@@ -95,13 +69,9 @@ def test_train_policy_errors_are_one_line(tmp_path):
         load_policy(tmp_path / "r", get_registry())
 
 
-def test_diffusion_policy_task_has_no_goals(tmp_path):
+def test_diffusion_policy_task_has_no_goals(tmp_path, tiny):
     write_episode(tmp_path / "ep.hdf5", synthetic_episode(10, size=16, dim=4))
-    config = load_config(
-        BARE_CONFIG,
-        {"policy": "diffusion-policy"},
-        [f"policy.{k}={json.dumps(v)}" for k, v in TINY.items()],
-    )
+    config = load_config(BARE_CONFIG, {"policy": "diffusion-policy"}, tiny.sets(policy="diffusion-policy"))
     task, dataset, paths = build_policy_task(Assembler(config, get_registry()), tmp_path)
     assert not task.model.uses_goal and not dataset.with_goal and len(paths) == 1
     batch = next(iter(task.loader(0)))

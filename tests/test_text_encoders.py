@@ -51,14 +51,13 @@ def test_t5_missing_dir_names_the_path(tmp_path):
         get_registry().build("text_encoder", "t5", {"model_dir": str(tmp_path / "nope")})
 
 
-def test_t5_loads_a_local_cogvideox_layout(tmp_path):
-    reg = get_registry()
-    tiny = reg.build("text_encoder", "t5", {"tiny_random": True, "max_tokens": 12})
-    tiny.model.save_pretrained(tmp_path / "text_encoder")
-    tiny.tokenizer.save_pretrained(tmp_path / "tokenizer")
-    loaded = reg.build("text_encoder", "t5", {"model_dir": str(tmp_path), "max_tokens": 12})
+def test_t5_loads_a_local_cogvideox_layout(tmp_path, tiny):
+    t5 = tiny.build("text_encoder", "t5")  # tiny and random
+    t5.model.save_pretrained(tmp_path / "text_encoder")
+    t5.tokenizer.save_pretrained(tmp_path / "tokenizer")
+    loaded = get_registry().build("text_encoder", "t5", {"model_dir": str(tmp_path), "max_tokens": t5.max_tokens})
     texts = ["lift the pot", "hand the block over"]
-    a, ma = tiny.encode(texts)
+    a, ma = t5.encode(texts)
     b, mb = loaded.encode(texts)
-    assert loaded.dim == tiny.dim == 32 and torch.equal(ma, mb)
+    assert loaded.dim == t5.dim == 32 and torch.equal(ma, mb)
     torch.testing.assert_close(a, b)

@@ -15,28 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from cogrobot.data.episodes import write_episode
-from cogrobot.data.prepare import prepare_dataset
-from cogrobot.data.synthetic import synthetic_episode
-from cogrobot.plugins.flow_opencv import DISFlow
-
 pytestmark = pytest.mark.slow
 COGROBOT = str(Path(sys.executable).with_name("cogrobot"))
-ARGS = ["--generator", "dit-small", "--text-encoder", "t5", "--conditioner", "none"]
-for _s in [
-    "generator.size=tiny",
-    "generator.frames=5",
-    "generator.height=16",
-    "generator.width=16",
-    "text_encoder.tiny_random=true",
-    "text_encoder.max_tokens=8",
-    "train.batch_size=4",
-    "train.log_every=1",
-    "train.checkpoint_every=5",
-    "train.progress=false",
-    "train.warmup_steps=5",
-]:
-    ARGS += ["--set", _s]
 
 
 def _env() -> dict:
@@ -48,32 +28,23 @@ def _losses(folder: Path) -> dict[int, float]:
     return {r["step"]: r["loss"] for r in rows}
 
 
+#: This file's own train settings: a checkpoint every 5 steps (the kill waits for step 10), 5 warm-up steps.
+SETS = ("train.checkpoint_every=5", "train.warmup_steps=5")
+
+
 @pytest.fixture(scope="module")
-def prepared(tmp_path_factory):
+def args(tiny, tiny_data) -> list[str]:
+    """``cogrobot train`` options of a tiny video run on the tiny dataset."""
+    return ["--data", str(tiny_data), *tiny.video_args(*SETS)]
+
+
+@pytest.fixture(scope="module")
+def prepared(tmp_path_factory, args):
+    """Three run directories (ref, killed, ddp), each with its autoencoder trained."""
     root = tmp_path_factory.mktemp("dist")
-    for i in range(3):
-        write_episode(root / "eps" / f"ep{i}.hdf5", synthetic_episode(steps=30, size=32, seed=i, instruction="go"))
-    prepare_dataset(
-        root / "eps",
-        root / "data",
-        {"size": 16, "num_frames": 5, "workers": 1, "val_fraction": 0.34},
-        DISFlow(),
-        progress=False,
-    )
     for run in ("ref", "killed", "ddp"):
         subprocess.run(
-            [
-                COGROBOT,
-                "train",
-                "autoencoder",
-                "--data",
-                str(root / "data"),
-                "--run-dir",
-                str(root / run),
-                *ARGS,
-                "--steps",
-                "2",
-            ],
+            [COGROBOT, "train", "autoencoder", "--run-dir", str(root / run), *args, "--steps", "2"],
             check=True,
             env=_env(),
             capture_output=True,
@@ -82,25 +53,20 @@ def prepared(tmp_path_factory):
     return root
 
 
-def _train(root: Path, run: str, *extra: str) -> list[str]:
-    return [
-        COGROBOT,
-        "train",
-        "text-to-flow",
-        "--data",
-        str(root / "data"),
-        "--run-dir",
-        str(root / run),
-        *ARGS,
-        *extra,
-    ]
+def _train(root: Path, args: list[str], run: str, *extra: str) -> list[str]:
+    return [COGROBOT, "train", "text-to-flow", "--run-dir", str(root / run), *args, *extra]
 
 
-def test_cli_sigkill_then_resume_repeats_the_losses(prepared):
-    subprocess.run(_train(prepared, "ref", "--steps", "40"), check=True, env=_env(), capture_output=True, timeout=600)
+def test_cli_sigkill_then_resume_repeats_the_losses(prepared, args):
+    subprocess.run(
+        _train(prepared, args, "ref", "--steps", "40"), check=True, env=_env(), capture_output=True, timeout=600
+    )
     folder = prepared / "killed" / "train" / "text-to-flow"
     proc = subprocess.Popen(
-        _train(prepared, "killed", "--steps", "40"), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        _train(prepared, args, "killed", "--steps", "40"),
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     deadline = time.time() + 300
     while time.time() < deadline and not (folder / "checkpoints" / "step-00000010").is_dir():
@@ -109,7 +75,7 @@ def test_cli_sigkill_then_resume_repeats_the_losses(prepared):
     proc.wait()
     assert max(_losses(folder)) < 40, "the training finished before it could be killed"
     subprocess.run(
-        _train(prepared, "killed", "--steps", "40", "--resume"),
+        _train(prepared, args, "killed", "--steps", "40", "--resume"),
         check=True,
         env=_env(),
         capture_output=True,
@@ -119,7 +85,7 @@ def test_cli_sigkill_then_resume_repeats_the_losses(prepared):
     assert sorted(ref) == list(range(1, 41)) and _losses(folder) == ref
 
 
-def test_torchrun_two_ranks_train_a_generator_and_rank0_writes(prepared):
+def test_torchrun_two_ranks_train_a_generator_and_rank0_writes(prepared, args):
     cmd = [
         sys.executable,
         "-m",
@@ -127,7 +93,7 @@ def test_torchrun_two_ranks_train_a_generator_and_rank0_writes(prepared):
         "--standalone",
         "--nproc_per_node",
         "2",
-        *_train(prepared, "ddp", "--steps", "6"),
+        *_train(prepared, args, "ddp", "--steps", "6"),
     ]
     res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]

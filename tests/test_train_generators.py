@@ -16,43 +16,9 @@ from cogrobot.cli import main
 from cogrobot.config import BARE_CONFIG as BARE
 from cogrobot.config import load_config
 from cogrobot.core.errors import ConfigError
-from cogrobot.data.episodes import write_episode
-from cogrobot.data.prepare import prepare_dataset
 from cogrobot.data.store import load_normalizer, open_split
-from cogrobot.data.synthetic import synthetic_episode
-from cogrobot.plugins.flow_opencv import DISFlow
 from cogrobot.registry import get_registry
 from cogrobot.rundir import RunDir
-from cogrobot.train.tasks import train as train_task
-
-TINY = [
-    "generator.size=tiny",
-    "generator.frames=5",
-    "generator.height=16",
-    "generator.width=16",
-    "text_encoder.tiny_random=true",
-    "text_encoder.max_tokens=8",
-    "train.batch_size=4",
-    "train.log_every=1",
-    "train.checkpoint_every=2",
-    "train.progress=false",
-    "train.steps=2",
-    "train.warmup_steps=1",
-]
-
-
-def config(*sets: str, conditioner: str = "concat"):
-    return load_config(
-        BARE, types={"generator": "dit-small", "text_encoder": "t5", "conditioner": conditioner}, sets=[*TINY, *sets]
-    )
-
-
-def train(task, cfg, run_dir, data_dir, **kw):
-    return train_task(task, Assembler(cfg, get_registry()), RunDir(run_dir), data_dir, **kw)
-
-
-def autoencoder_weights(run_dir):
-    return RunDir(run_dir).autoencoder_weights
 
 
 def losses(folder) -> list[float]:
@@ -60,27 +26,11 @@ def losses(folder) -> list[float]:
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("gen")
-    for i in range(3):
-        ep = synthetic_episode(steps=30, size=32, velocity=(1.0 + 0.5 * i, 0.5), seed=i, instruction=f"task {i % 2}")
-        write_episode(root / "eps" / f"ep{i}.hdf5", ep)
-    prepare_dataset(
-        root / "eps",
-        root / "data",
-        {"size": 16, "num_frames": 5, "workers": 1, "val_fraction": 0.34},
-        DISFlow(),
-        progress=False,
-    )
-    return root / "data"
-
-
-@pytest.fixture(scope="module")
-def run(tmp_path_factory, data):
+def run(tmp_path_factory, tiny, tiny_data):
     """A run with all four tasks trained for 2 steps."""
     run_dir = tmp_path_factory.mktemp("run")
     for task in ("autoencoder", "text-to-flow", "flow-to-video", "sft"):
-        train(task, config(), run_dir, data, log=lambda s: None)
+        tiny.train(task, tiny.video_config(), run_dir, tiny_data)
     return run_dir
 
 
@@ -89,7 +39,7 @@ def test_every_task_trains_into_its_folder(run):
         folder = run / "train" / task
         assert [json.loads(ln)["step"] for ln in (folder / "log.jsonl").read_text().splitlines()] == [1, 2]
         assert (folder / "model" / "model.safetensors").is_file() and (folder / "data.json").is_file()
-    ae = load_file(str(autoencoder_weights(run)))
+    ae = load_file(str(RunDir(run).autoencoder_weights))
     assert int(ae["latent_std_steps"]) == 2  # the autoencoder really trained (its latent scale was updated)
     for task in ("text-to-flow", "flow-to-video", "sft"):  # ... and is frozen inside each generator
         gen = load_file(str(run / "train" / task / "model" / "model.safetensors"))
@@ -100,52 +50,53 @@ def test_every_task_trains_into_its_folder(run):
 
 
 @pytest.mark.parametrize("conditioner", ["concat", "cross-attention"])
-def test_flow_to_video_trains_with_each_flow_conditioner(tmp_path, data, run, conditioner):
+def test_flow_to_video_trains_with_each_flow_conditioner(tmp_path, tiny, tiny_data, run, conditioner):
     _copy_autoencoder(run, tmp_path)
-    summary = train(
-        "flow-to-video", config("train.steps=1", conditioner=conditioner), tmp_path, data, log=lambda s: None
+    summary = tiny.train(
+        "flow-to-video", tiny.video_config("train.steps=1", conditioner=conditioner), tmp_path, tiny_data
     )
     assert summary["steps"] == 1 and np.isfinite(summary["final_loss"])
 
 
 def _copy_autoencoder(run, run_dir) -> None:
-    target = autoencoder_weights(run_dir)
+    target = RunDir(run_dir).autoencoder_weights
     target.parent.mkdir(parents=True)
-    target.write_bytes(autoencoder_weights(run).read_bytes())
+    target.write_bytes(RunDir(run).autoencoder_weights.read_bytes())
 
 
-def test_errors_name_the_fix(tmp_path, data, run):
+def test_errors_name_the_fix(tmp_path, tiny, tiny_data, run):
     with pytest.raises(ConfigError, match="run 'cogrobot train autoencoder'"):
-        train("text-to-flow", config(), tmp_path, data)
+        tiny.train("text-to-flow", tiny.video_config(), tmp_path, tiny_data)
     with pytest.raises(ConfigError, match="flow-to-video needs a flow conditioner"):
-        train("flow-to-video", config(conditioner="none"), tmp_path, data)
+        tiny.train("flow-to-video", tiny.video_config(conditioner="none"), tmp_path, tiny_data)
     _copy_autoencoder(run, tmp_path)
     with pytest.raises(ConfigError, match=r"clips are \(5, 3, 16, 16\).*generator.frames/height/width"):
-        train("sft", config("generator.height=32", "generator.width=32"), tmp_path, data)
+        tiny.train("sft", tiny.video_config("generator.height=32", "generator.width=32"), tmp_path, tiny_data)
 
 
-def test_generator_resume_repeats_the_losses(tmp_path, data, run):
+def test_generator_resume_repeats_the_losses(tmp_path, tiny, tiny_data, run):
     for d in ("a", "b"):
         _copy_autoencoder(run, tmp_path / d)
-    train("text-to-flow", config("train.steps=4"), tmp_path / "a", data, log=lambda s: None)
-    train("text-to-flow", config("train.steps=2"), tmp_path / "b", data, log=lambda s: None)
+    tiny.train("text-to-flow", tiny.video_config("train.steps=4"), tmp_path / "a", tiny_data)
+    tiny.train("text-to-flow", tiny.video_config("train.steps=2"), tmp_path / "b", tiny_data)
     with pytest.raises(ConfigError, match="pass --resume"):
-        train("text-to-flow", config("train.steps=4"), tmp_path / "b", data)
+        tiny.train("text-to-flow", tiny.video_config("train.steps=4"), tmp_path / "b", tiny_data)
     with pytest.raises(ConfigError, match="same global batch"):
-        train("text-to-flow", config("train.steps=4", "train.batch_size=2"), tmp_path / "b", data, resume=True)
-    train("text-to-flow", config("train.steps=4"), tmp_path / "b", data, resume=True, log=lambda s: None)
+        config = tiny.video_config("train.steps=4", "train.batch_size=2")
+        tiny.train("text-to-flow", config, tmp_path / "b", tiny_data, resume=True)
+    tiny.train("text-to-flow", tiny.video_config("train.steps=4"), tmp_path / "b", tiny_data, resume=True)
     a, b = losses(tmp_path / "a" / "train" / "text-to-flow"), losses(tmp_path / "b" / "train" / "text-to-flow")
     assert len(a) == 4 and a == b
 
 
-def test_init_from_loads_the_first_stage(tmp_path, data, run):
+def test_init_from_loads_the_first_stage(tmp_path, tiny, tiny_data, run):
     _copy_autoencoder(run, tmp_path)
     msgs = []
-    train(
+    tiny.train(
         "sft",
-        config("train.steps=1", "train.lr=1e-12", "train.ema_decay=0"),
+        tiny.video_config("train.steps=1", "train.lr=1e-12", "train.ema_decay=0"),
         tmp_path,
-        data,
+        tiny_data,
         init_from=run / "train" / "sft",
         log=msgs.append,
     )
@@ -155,9 +106,9 @@ def test_init_from_loads_the_first_stage(tmp_path, data, run):
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
-def test_predict_writes_flow_decoded_flow_and_clip(tmp_path, data, run):
+def test_predict_writes_flow_decoded_flow_and_clip(tmp_path, tiny_data, run):
     frame = tmp_path / "frame.png"
-    Image.fromarray(np.array(open_split(data, "val")["first_frame"][0])).save(frame)
+    Image.fromarray(np.array(open_split(tiny_data, "val")["first_frame"][0])).save(frame)
     out = tmp_path / "pred"
     res = CliRunner().invoke(
         main,
@@ -169,7 +120,7 @@ def test_predict_writes_flow_decoded_flow_and_clip(tmp_path, data, run):
     flow = np.load(out / "flow.npy")
     assert flow.shape == (4, 16, 16, 2) and flow.dtype == np.float32
     flow_video = np.asarray(Image.open(out / "flow_video.png")).reshape(16, 5, 16, 3).transpose(1, 0, 2, 3)
-    np.testing.assert_allclose(flow, load_normalizer(data).decode(flow_video), atol=1e-4)
+    np.testing.assert_allclose(flow, load_normalizer(tiny_data).decode(flow_video), atol=1e-4)
     clip = Image.open(out / "clip.gif")
     assert clip.n_frames == 5 and clip.size == (16, 16)
     assert np.asarray(Image.open(out / "clip.png")).shape == (16, 80, 3)
@@ -179,28 +130,10 @@ def test_predict_writes_flow_decoded_flow_and_clip(tmp_path, data, run):
     assert bad.exit_code == 2 and "no trained models" in bad.output
 
 
-def test_train_cli_runs_one_task(tmp_path, data, run):
+def test_train_cli_runs_one_task(tmp_path, tiny, tiny_data, run):
     _copy_autoencoder(run, tmp_path)
-    args = [
-        "train",
-        "sft",
-        "--config",
-        str(BARE),
-        "--data",
-        str(data),
-        "--run-dir",
-        str(tmp_path),
-        "--generator",
-        "dit-small",
-        "--text-encoder",
-        "t5",
-        "--conditioner",
-        "none",
-        "--steps",
-        "1",
-    ]
-    for s in TINY:
-        args += ["--set", s]
+    args = ["train", "sft", "--config", str(BARE), "--data", str(tiny_data), "--run-dir", str(tmp_path)]
+    args += [*tiny.video_args(), "--steps", "1"]
     res = CliRunner().invoke(main, args)
     assert res.exit_code == 0, res.output
     assert json.loads(res.output[res.output.index("{") :])["steps"] == 1
@@ -208,7 +141,7 @@ def test_train_cli_runs_one_task(tmp_path, data, run):
 
 
 @pytest.mark.parametrize("task", ["text-to-flow", "flow-to-video"])
-def test_cached_latents_train_the_same_as_encoding_every_batch(tmp_path, run, data, task):
+def test_cached_latents_train_the_same_as_encoding_every_batch(tmp_path, tiny, run, tiny_data, task):
     """Pre-encoded latents (shared beside the autoencoder) give the losses of per-batch encoding."""
     import shutil
 
@@ -221,23 +154,23 @@ def test_cached_latents_train_the_same_as_encoding_every_batch(tmp_path, run, da
         shutil.copytree(
             run / "train" / "autoencoder", run_dir / "train" / "autoencoder", ignore=shutil.ignore_patterns("latents")
         )
-        train(task, config(f"train.cache_latents={str(cached).lower()}"), run_dir, data, log=lambda s: None)
+        tiny.train(task, tiny.video_config(f"train.cache_latents={str(cached).lower()}"), run_dir, tiny_data)
         curves[cached] = losses(run_dir / "train" / task)
     assert curves[True] == pytest.approx(curves[False], rel=1e-4)
     folders = list(RunDir(run_dir).latent_cache.iterdir())
     assert len(folders) == 1 and folders[0].parent.parent == run_dir / "train" / "autoencoder"
     meta = describe(folders[0])
-    assert meta["clips"] == len(open_split(data, "train")["start"]) and "first_frame" in meta["kinds"]
+    assert meta["clips"] == len(open_split(tiny_data, "train")["start"]) and "first_frame" in meta["kinds"]
     assert not list(RunDir(tmp_path / "cached-False").latent_cache.glob("*"))  # off means off
 
 
-def test_latent_cache_is_reused_and_keyed_by_the_autoencoder(tmp_path, run, data):
+def test_latent_cache_is_reused_and_keyed_by_the_autoencoder(tmp_path, tiny, run, tiny_data):
     from cogrobot.data.dataset import PreparedDataset
     from cogrobot.train.latents import cache_key, cached_latents
     from cogrobot.train.tasks import task_generator
 
-    gen = task_generator("text-to-flow", Assembler(config(), get_registry()), RunDir(run))
-    clips = PreparedDataset(data, "train")
+    gen = task_generator("text-to-flow", Assembler(tiny.video_config(), get_registry()), RunDir(run))
+    clips = PreparedDataset(tiny_data, "train")
     logs = []
     first = cached_latents(
         gen, clips, ("first_frame", "flow_video"), cache_root=tmp_path, content_hash="h", log=logs.append
@@ -254,18 +187,18 @@ def test_latent_cache_is_reused_and_keyed_by_the_autoencoder(tmp_path, run, data
     assert cache_key(gen, "other", "train") != cache_key(gen, "h", "train")
 
 
-def test_eval_flow_scores_generated_flow_against_zero_flow(tmp_path, run, data):
+def test_eval_flow_scores_generated_flow_against_zero_flow(tmp_path, run, tiny_data):
     from cogrobot.data.dataset import PreparedDataset
     from cogrobot.io import read_json
 
     out = tmp_path / "epe.json"
-    res = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--data", str(data), "--out", str(out)])
+    res = CliRunner().invoke(main, ["eval-flow", "--run", str(run), "--data", str(tiny_data), "--out", str(out)])
     assert res.exit_code == 0, res.output
     r = read_json(out)
-    val = PreparedDataset(data, "val")
+    val = PreparedDataset(tiny_data, "val")
     assert r["clips"] == len(val) and "beats zero flow" in res.output
-    norm = load_normalizer(data)
-    arrays = open_split(data, "val")
+    norm = load_normalizer(tiny_data)
+    arrays = open_split(tiny_data, "val")
     zero = [  # the baseline by hand: the mean magnitude of the decoded ground-truth flow
         float(
             np.linalg.norm(
@@ -294,7 +227,7 @@ def test_eval_flow_scores_generated_flow_against_zero_flow(tmp_path, run, data):
     assert bad.exit_code != 0 and "give a .png or .gif" in bad.output
 
 
-def test_eval_video_scores_a_run_trained_stage_by_stage(tmp_path, run, data):
+def test_eval_video_scores_a_run_trained_stage_by_stage(tmp_path, run, tiny_data):
     from cogrobot.data.dataset import PreparedDataset
     from cogrobot.io import read_json
 
@@ -302,7 +235,7 @@ def test_eval_video_scores_a_run_trained_stage_by_stage(tmp_path, run, data):
     assert res.exit_code == 0, res.output
     assert res.output.startswith("flow-to-video: 2 clips") and "| Metric |" in res.output
     metrics = read_json(run / "metrics.json")
-    assert metrics["n_clips"] == min(2, len(PreparedDataset(data, "val")))
+    assert metrics["n_clips"] == min(2, len(PreparedDataset(tiny_data, "val")))
     m = metrics["metrics"]
     assert m["psnr"]["available"] and m["psnr"]["n"] == metrics["n_clips"]
     assert m["epe"]["available"] and m["psnr_gt_flow"]["available"]  # text-to-flow's flow, and the GT-flow clip
