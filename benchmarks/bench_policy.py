@@ -1,38 +1,62 @@
-"""Benchmark the diffusion policies: inference latency per action chunk and training samples/s.
+"""Benchmark the diffusion policies against a baseline commit: chunk latency and training samples/s.
 
-For ``goal-diffusion`` and ``diffusion-policy`` at the default config (64x64 frames, 10 DDIM steps) it prints:
+The baseline (default: the commit before the policy speed work) is checked out with ``git worktree``
+into a temporary folder and measured by this same script, in its own processes with ``PYTHONPATH``
+pointing at it, alternating with the working tree round by round (A B, B A, A B, ...), so that both
+see the same machine load. Each figure is the median over rounds of each round's median, and
+``new/base`` is the median of the per-round ratios (min-max beside it). Wall time is the figure;
+CPU time of the process (``cpu``) is printed beside it, being less sensitive to other processes on
+a shared machine. For ``goal-diffusion`` and ``diffusion-policy`` at the default config (64x64 frames,
+To 2, chunk 16, 10 DDIM steps):
 
-- encode:    one pass of the ResNet-18 encoders over a prediction's frames (To history + goal), the baseline
-- chunk:     ``predict`` of one action chunk (B=1, ``inference_steps`` DDIM steps), and chunk / encode
-- per step:  chunk latency / n_action_steps (receding horizon), and the control rate that allows
-- control:   ``RecedingHorizon.act`` steps/s over a stream of observations (resize + queue + replanning)
-- train:     samples/s of loss + backward + AdamW on random tensors (bare), and through the real data path
-             (PolicyDataset over synthetic episodes, collate, the same step), with data / bare
+- encode:   the ResNet-18 encoders' pass over one prediction's frames (To history + goal), batch 1
+- chunk:    ``predict`` of one action chunk, batch 1; per step: chunk / n_action_steps
+- control:  ``RecedingHorizon.act`` steps/s over a stream of 96x96 observations (resize, queue, replanning)
+- train:    samples/s of loss + backward + AdamW (built as the Trainer builds it) on random tensors;
+            ``model`` is loss + backward alone; ``data`` the same step fed by PolicyDataset + collate
+- numerics: max |new - base| of one chunk predicted from the same weights, inputs and noise
 
-    .venv/bin/python benchmarks/bench_policy.py            # default sizes (the reported numbers)
-    .venv/bin/python benchmarks/bench_policy.py --quick    # tiny sizes: checks that it runs
-    .venv/bin/python benchmarks/bench_policy.py --device cuda --batch 64
+    nice .venv/bin/python benchmarks/bench_policy.py                 # the reported figures (5 rounds, 1 thread)
+    nice .venv/bin/python benchmarks/bench_policy.py --threads 2     # torch's default on a 2-core machine
+    .venv/bin/python benchmarks/bench_policy.py --quick --rounds 1   # tiny sizes: checks that it runs
+    .venv/bin/python benchmarks/bench_policy.py --baseline none      # this tree only
 
-Run on an idle machine: on a shared CPU the ratios, not the absolute numbers, are the meaningful part.
+Run it on an idle machine; on a shared one the ratios are the meaningful part.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+#: The last commit before the policy speed work (issue 14, item 3): its policy code is "today's".
+BASELINE = "74aef6604e19f3890c326c68ee252700eb2c9f9b"
+POLICIES = ("goal-diffusion", "diffusion-policy")
+FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_tile")
 
 
-def timed(fn, repeats: int, sync) -> float:
-    """Median seconds of ``fn()`` over ``repeats`` calls after one warm-up."""
+# ---------------------------------------------------------------------------------------- one tree
+def timed(fn, repeats: int, sync) -> tuple[float, float]:
+    """Median (wall, process CPU) seconds of ``fn()`` over ``repeats`` calls after one warm-up."""
     fn()
     sync()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         sync()
-        times.append(time.perf_counter() - t0)
-    return sorted(times)[len(times) // 2]
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def bench_one(name: str, params: dict, args, device) -> dict:
@@ -56,7 +80,8 @@ def bench_one(name: str, params: dict, args, device) -> dict:
     policy.eval()
     with torch.no_grad():
         encode = timed(lambda: policy.condition(images, state, goal), args.repeats, sync)
-        chunk = timed(lambda: policy.predict(images, state, goal), args.repeats, sync)
+    chunk = timed(lambda: policy.predict(images, state, goal), args.repeats, sync)
+    probe = policy.predict(images, state, goal, generator=torch.Generator().manual_seed(1))[0]
     steps_per_chunk = policy.config.n_action_steps
 
     # closed-loop control without a simulator: fresh observation each step, replanning every n_action_steps
@@ -71,9 +96,11 @@ def bench_one(name: str, params: dict, args, device) -> dict:
     sync()
     control_rate = len(frames) / (time.perf_counter() - t0)
 
-    # training: bare step on random tensors vs. the data path
+    # training: the model's step, and with AdamW as the Trainer builds it, on random tensors and through the data
+    from cogrobot.train.loop import param_groups
+
     policy.train()
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW(param_groups(policy, 0.0), lr=1e-4)
     b = args.batch
     rand = PolicyBatch(
         torch.rand(b, to, 3, s, s, device=device),
@@ -82,13 +109,18 @@ def bench_one(name: str, params: dict, args, device) -> dict:
         torch.rand(b, 3, s, s, device=device) if policy.uses_goal else None,
     )
 
+    def model_step(batch):
+        policy.loss(batch).backward()
+
     def step(batch):
         loss = policy.loss(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    bare = b / timed(lambda: step(rand), args.train_repeats, sync)
+    model = timed(lambda: model_step(rand), args.train_repeats, sync)
+    opt.zero_grad(set_to_none=True)
+    bare = timed(lambda: step(rand), args.train_repeats, sync)
     eps = [synthetic_episode(args.episode_steps, size=96, seed=i, dim=14) for i in range(4)]
     data = dataset_for(policy, eps)
     order = np.random.default_rng(0).permutation(len(data))
@@ -103,69 +135,175 @@ def bench_one(name: str, params: dict, args, device) -> dict:
         )
         step(batch)
 
-    piped = b / timed(data_step, args.train_repeats, sync)
+    piped = timed(data_step, args.train_repeats, sync)
     return {
-        "policy": name,
         "params_m": sum(p.numel() for p in policy.parameters()) / 1e6,
-        "encode_ms": encode * 1e3,
-        "chunk_ms": chunk * 1e3,
-        "chunk_over_encode": chunk / encode,
-        "inference_steps": policy.config.inference_steps,
-        "per_step_ms": chunk * 1e3 / steps_per_chunk,
-        "policy_hz": steps_per_chunk / chunk,
+        "encode_ms": encode[0] * 1e3,
+        "encode_cpu_ms": encode[1] * 1e3,
+        "chunk_ms": chunk[0] * 1e3,
+        "chunk_cpu_ms": chunk[1] * 1e3,
+        "per_step_ms": chunk[0] * 1e3 / steps_per_chunk,
         "control_steps_per_s": control_rate,
-        "train_bare_samples_s": bare,
-        "train_data_samples_s": piped,
-        "data_over_bare": piped / bare,
+        "train_samples_s": b / bare[0],
+        "train_cpu_samples_s": b / bare[1],
+        "model_step_samples_s": b / model[0],
+        "train_data_samples_s": b / piped[0],
+        "probe": probe.cpu().tolist(),
     }
+
+
+def worker(args) -> None:
+    """Measure the code on ``sys.path`` (this tree or the baseline's) and write JSON to ``args.worker``."""
+    import torch
+
+    import cogrobot
+    from cogrobot.policy.model import TINY
+
+    torch.set_num_threads(args.threads)
+    params = dict(TINY) if args.quick else {}
+    device = torch.device(args.device)
+    rows = {name: bench_one(name, params, args, device) for name in POLICIES}
+    Path(args.worker).write_text(json.dumps({"code": str(Path(cogrobot.__file__).parent.parent), "rows": rows}))
+
+
+# ---------------------------------------------------------------------------------------- driver
+def machine() -> dict:
+    """CPU model, the flags that decide the kernels, cores, torch version and the load."""
+    model, flags = platform.processor() or "?", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+    except OSError:
+        pass
+    import torch
+
+    return {
+        "cpu": model,
+        "flags": [f for f in FLAGS if f in flags],
+        "cores": os.cpu_count(),
+        "torch": torch.__version__,
+        "load_avg": os.getloadavg(),
+        "nice": os.nice(0),
+    }
+
+
+def run_tree(root: Path, args, tag: str) -> dict:
+    out = Path(tempfile.mkstemp(prefix=f"bench-policy-{tag}-", suffix=".json")[1])
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(out), "--threads", str(args.threads)]
+    cmd += ["--device", args.device, "--batch", str(args.batch)] + (["--quick"] if args.quick else [])
+    env = {**os.environ, "PYTHONPATH": str(root), "HF_HUB_OFFLINE": "1"}
+    subprocess.run(cmd, check=True, cwd=root, env=env)
+    result = json.loads(out.read_text())
+    out.unlink()
+    if Path(result["code"]).resolve() != root.resolve():
+        raise RuntimeError(f"the {tag} worker imported cogrobot from {result['code']}, not {root}")
+    return result["rows"]
+
+
+def baseline_tree(rev: str) -> tuple[Path, Path]:
+    """``git worktree add`` of ``rev`` in a temporary folder; returns (folder, worktree path)."""
+    tmp = Path(tempfile.mkdtemp(prefix="pol-base-"))
+    tree = tmp / "tree"
+    subprocess.run(["git", "worktree", "add", "--detach", str(tree), rev], cwd=ROOT, check=True, capture_output=True)
+    return tmp, tree
+
+
+METRICS = (  # (key, label, higher is better)
+    ("encode_ms", "encode ms", False),
+    ("chunk_ms", "chunk ms", False),
+    ("chunk_cpu_ms", "chunk cpu ms", False),
+    ("per_step_ms", "per step ms", False),
+    ("control_steps_per_s", "control steps/s", True),
+    ("train_samples_s", "train samples/s", True),
+    ("train_cpu_samples_s", "train cpu samples/s", True),
+    ("model_step_samples_s", "model step samples/s", True),
+    ("train_data_samples_s", "train+data samples/s", True),
+)
+
+
+def report(rounds: list[dict], has_base: bool) -> dict:
+    summary = {}
+    for name in POLICIES:
+        print(f"\n{name} ({rounds[0]['new'][name]['params_m']:.1f} M parameters), medians of {len(rounds)} rounds")
+        print("| figure | base | new | new/base (speed-up) | min-max |" if has_base else "| figure | new |")
+        print("|---|---|---|---|---|" if has_base else "|---|---|")
+        summary[name] = {}
+        for key, label, higher in METRICS:
+            new = statistics.median(r["new"][name][key] for r in rounds)
+            if not has_base:
+                print(f"| {label} | {new:.3g} |")
+                summary[name][key] = {"new": new}
+                continue
+            base = statistics.median(r["base"][name][key] for r in rounds)
+            ups = [
+                (r["new"][name][key] / r["base"][name][key]) if higher else (r["base"][name][key] / r["new"][name][key])
+                for r in rounds
+            ]
+            up = statistics.median(ups)
+            print(f"| {label} | {base:.3g} | {new:.3g} | x{up:.2f} | {min(ups):.2f}-{max(ups):.2f} |")
+            summary[name][key] = {"base": base, "new": new, "speedup": up, "speedups": ups}
+        if has_base:
+            diff = max(
+                abs(a - b)
+                for r in rounds
+                for ra, rb in zip(r["new"][name]["probe"], r["base"][name]["probe"])
+                for a, b in zip(ra, rb)
+            )
+            print(f"numerics: max |new - base| over one chunk (actions in [-1, 1]): {diff:.2e}")
+            summary[name]["max_abs_chunk_diff"] = diff
+    return summary
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="tiny sizes, to check the script runs")
+    ap.add_argument("--quick", action="store_true", help="tiny sizes and few repeats, to check the script runs")
+    ap.add_argument("--rounds", type=int, default=5, help="alternating rounds of baseline and new (default 5)")
+    ap.add_argument("--baseline", default=BASELINE, help="commit to compare with, a folder holding a tree, or 'none'")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--batch", type=int, default=None, help="training batch size (default 8, quick 2)")
-    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     ap.add_argument("--json", default=None, help="also write the results to this JSON file")
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    import torch
-
-    from cogrobot.policy.model import TINY
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    params = dict(TINY) if args.quick else {}
     args.batch = args.batch or (2 if args.quick else 8)
-    args.repeats, args.train_repeats = (2, 2) if args.quick else (10, 5)
+    args.repeats, args.train_repeats = (2, 2) if args.quick else (20, 5)
     args.control_steps, args.episode_steps = (8, 12) if args.quick else (64, 60)
-    device = torch.device(args.device)
-    rows = [bench_one(name, params, args, device) for name in ("goal-diffusion", "diffusion-policy")]
-    print(f"device {device}, threads {torch.get_num_threads()}, batch {args.batch}, config {params or 'defaults'}")
-    head = (
-        "policy",
-        "params_m",
-        "encode_ms",
-        "chunk_ms",
-        "chunk_over_encode",
-        "per_step_ms",
-        "policy_hz",
-        "control_steps_per_s",
-        "train_bare_samples_s",
-        "train_data_samples_s",
-        "data_over_bare",
-    )
-    print(" | ".join(head))
-    for r in rows:
-        print(" | ".join(r[k] if isinstance(r[k], str) else f"{r[k]:.3g}" for k in head))
-    g, d = rows
-    print(
-        f"goal-diffusion / diffusion-policy: chunk latency x{g['chunk_ms'] / d['chunk_ms']:.2f}, "
-        f"training samples/s x{g['train_bare_samples_s'] / d['train_bare_samples_s']:.2f}"
-    )
-    if args.json:
-        from cogrobot.io import write_json
+    if args.worker:
+        return worker(args)
 
-        write_json(args.json, {"device": str(device), "batch": args.batch, "rows": rows})
+    info = machine()
+    print(f"cpu: {info['cpu']}, {info['cores']} cores, flags {' '.join(info['flags'])}; torch {info['torch']}")
+    print(f"threads {args.threads}, batch {args.batch}, nice {info['nice']}, load average {info['load_avg']}")
+    tmp = None
+    if args.baseline == "none":
+        base = None
+    elif Path(args.baseline).is_dir():
+        base = Path(args.baseline)
+    else:
+        tmp, base = baseline_tree(args.baseline)
+        print(f"baseline {args.baseline[:12]} checked out in {base}")
+    rounds = []
+    try:
+        for i in range(args.rounds):
+            order = [("base", base), ("new", ROOT)] if i % 2 == 0 else [("new", ROOT), ("base", base)]
+            results = {tag: run_tree(root, args, tag) for tag, root in order if root is not None}
+            rounds.append(results)
+            print(f"round {i + 1}/{args.rounds} done", flush=True)
+    finally:
+        if tmp is not None:
+            subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=ROOT, check=False)
+            subprocess.run(["rm", "-rf", str(tmp)], check=False)
+    summary = report(rounds, base is not None)
+    info["load_avg_end"] = os.getloadavg()
+    print(f"\nload average at the end {info['load_avg_end']}")
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps({"machine": info, "args": vars(args), "summary": summary, "rounds": rounds})
+        )
 
 
 if __name__ == "__main__":

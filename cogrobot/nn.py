@@ -7,6 +7,20 @@ import math
 import torch
 from torch import nn
 
+#: 2 * sqrt(2 / pi): tanh(u) = 2 sigmoid(2u) - 1, so the tanh GELU is x * sigmoid(this * (x + 0.044715 x^3)).
+_GELU_TANH_K = 2.0 * math.sqrt(2.0 / math.pi)
+
+
+def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
+    """``F.gelu(x, approximate="tanh")``; under torch.compile written with a sigmoid (the same function).
+
+    Inductor's CPU code for the tanh form costs about 2.5x the sigmoid form (6.3 against 2.7 ms at
+    2560 x 1024, one thread); eager aten's own kernel is the faster of the two there.
+    """
+    if torch.compiler.is_compiling():
+        return x * torch.sigmoid(_GELU_TANH_K * (x + 0.044715 * (x * x * x)))
+    return nn.functional.gelu(x, approximate="tanh")
+
 
 def sincos(positions: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
     """(N,) positions (int or float) -> (N, dim) sinusoidal embedding, [cos | sin] halves."""
@@ -77,13 +91,15 @@ class FiLMResBlock1d(nn.Module):
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * out_channels))
         self.skip = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
 
-    def modulation(self, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def modulation(self, cond: torch.Tensor, *, activated: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """cond (N, D) -> FiLM (gain, shift), each (N, C_out, 1), with gain = 1 + scale.
 
         It depends on the condition only: a caller that reuses a condition (the denoising steps of
         one sample) can compute it once, for all of them in one batch, and call :meth:`modulated`.
+        ``activated``: ``cond`` is already ``mish(cond)`` (blocks sharing one condition apply it once).
         """
-        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)  # (N, C_out, 1) each
+        film = self.film[1](cond) if activated else self.film(cond)
+        scale, shift = film.unsqueeze(-1).chunk(2, dim=1)  # (N, C_out, 1) each
         return 1 + scale, shift
 
     def modulated(self, x: torch.Tensor, gain: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:

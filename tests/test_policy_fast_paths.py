@@ -86,3 +86,36 @@ def test_predict_matches_a_step_by_step_ddim_loop(name):
         for t in sched.timesteps:
             x = sched.step(policy.denoiser(x, t.expand(3), cond), t, x, generator=gen).prev_sample
     torch.testing.assert_close(got, policy.action_norm.unnormalize(x), rtol=1e-5, atol=1e-5)
+
+
+def tiny_goal_policy():
+    torch.manual_seed(0)
+    return get_registry().build("policy", "goal-diffusion", TINY, action_dim=5, state_dim=6).eval()
+
+
+def test_traced_denoiser_matches_eager_and_follows_the_weights():
+    policy = tiny_goal_policy()
+    unet = policy.denoiser
+    names = set(policy.state_dict())
+    with torch.no_grad():
+        cond = torch.randn(3, policy.cond_dim)
+        mods = unet.modulations(torch.tensor([3, 7, 11]), cond)
+        x = torch.randn(3, policy.action_steps, 5)
+        torch.testing.assert_close(unet.traced_denoise(x, mods), unet.denoise(x, mods), rtol=1e-6, atol=1e-6)
+        assert set(policy.state_dict()) == names  # the trace is no submodule: checkpoints are unchanged
+        for p in unet.parameters():  # in-place updates, as an optimiser or load_state_dict makes them
+            p.mul_(0.5)
+        one = [(gain[:1], shift[:1]) for gain, shift in mods]  # another batch size, the same trace
+        torch.testing.assert_close(unet.traced_denoise(x[:1], one), unet.denoise(x[:1], one), rtol=1e-6, atol=1e-6)
+
+
+def test_predict_gives_the_same_chunks_before_and_after_it_starts_tracing():
+    policy = tiny_goal_policy()
+    g = torch.Generator().manual_seed(1)
+    s = policy.image_size
+    images, state = torch.rand(2, 2, 3, s, s, generator=g), torch.rand(2, 2, 6, generator=g)
+    goal = torch.rand(2, 3, s, s, generator=g)
+    chunks = [policy.predict(images, state, goal, generator=torch.Generator().manual_seed(2)) for _ in range(4)]
+    assert policy.trace_denoiser_after is not None and policy.denoiser._traces  # the last calls were traced
+    for chunk in chunks[1:]:
+        torch.testing.assert_close(chunk, chunks[0], rtol=1e-6, atol=1e-6)

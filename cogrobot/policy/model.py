@@ -145,6 +145,9 @@ class GoalDiffusionPolicy(GoalPolicy):
     Config = GoalDiffusionConfig
     test_params = TINY
     with_goal = True
+    #: From this many ``predict`` calls on, the denoiser runs through a TorchScript trace (the same kernels,
+    #: about half the time of an eager step at batch 1 on a CPU; tracing costs about a second, once); None: never.
+    trace_denoiser_after: int | None = 2
 
     def __init__(self, config=None, *, action_dim: int = 14, state_dim: int = 14):
         super().__init__(config, action_dim=action_dim, state_dim=state_dim)
@@ -173,6 +176,7 @@ class GoalDiffusionPolicy(GoalPolicy):
         )
         self.train_scheduler = DDPMScheduler(**sched)
         self.sample_scheduler = DDIMScheduler(**sched)
+        self._chunks = 0  # predict calls so far (see trace_denoiser_after)
 
     @property
     def uses_goal(self) -> bool:
@@ -289,9 +293,12 @@ class GoalDiffusionPolicy(GoalPolicy):
         steps = sched.timesteps
         # The FiLM parameters depend on (t, c) only: those of every step, in one batch of len(steps) * B rows.
         mods = self.denoiser.modulations(steps.repeat_interleave(b), cond.repeat(len(steps), 1))
+        self._chunks += 1
+        trace = self.trace_denoiser_after is not None and self._chunks > self.trace_denoiser_after
+        denoise = self.denoiser.traced_denoise if trace else self.denoiser.denoise
         for i, t in enumerate(steps):
             rows = slice(i * b, (i + 1) * b)
-            eps = self.denoiser.denoise(x, [(gain[rows], shift[rows]) for gain, shift in mods])
+            eps = denoise(x, [(gain[rows], shift[rows]) for gain, shift in mods])
             x = sched.step(eps, t, x, generator=generator).prev_sample
         actions = self.action_norm.unnormalize(x)
         if not torch.isfinite(actions).all():
