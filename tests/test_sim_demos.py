@@ -76,6 +76,23 @@ def test_unstable_attempts_are_counted_not_written(tmp_path):
     assert len(list_episodes(tmp_path)) == 1 and read_episode(tmp_path / "episode_0000.hdf5").attrs["seed"] == 2
 
 
+def test_a_second_call_resumes_after_the_attempts_already_made(tmp_path):
+    sim = _Flaky({"image_size": 16})
+    try:
+        generate_demos(sim, 1, tmp_path, first_seed=1, progress=False)  # seed 1 fails, seed 2 is episode 0
+        first = (tmp_path / "episode_0000.hdf5").stat().st_mtime_ns
+        summary = generate_demos(sim, 2, tmp_path, first_seed=1, progress=False)
+        other = generate_demos(sim, 1, tmp_path / "other", first_seed=3, progress=False)
+    finally:
+        sim.close()
+    # seeds 1 and 3 fail, 2 and 4 succeed: the second call went on from seed 3
+    assert summary["attempts"] == 4 and summary["successes"] == 2
+    assert summary["failures"] == {"simulation unstable at step 1": 2}
+    assert (tmp_path / "episode_0000.hdf5").stat().st_mtime_ns == first  # not made again
+    assert read_episode(tmp_path / "episode_0001.hdf5").attrs["seed"] == 4
+    assert other["attempts"] == 2  # other settings (another first seed) start over
+
+
 def test_render_and_animate_write_pictures(tmp_path):
     png, gif = tmp_path / "scene.png", tmp_path / "demo.gif"
     r = CliRunner().invoke(

@@ -11,6 +11,7 @@ stored beside the frames (layout in :mod:`cogrobot.data.geometry`) for exact opt
 
 from __future__ import annotations
 
+import json
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -119,6 +120,8 @@ def generate_demos(
     Seeds ``first_seed, first_seed + 1, ...`` are tried until enough succeed or ``max_attempts``
     (default ``2 * episodes + 10``) is reached. Failed attempts are counted by reason, not written.
     ``geometry`` stores each step's scene geometry too (:mod:`cogrobot.data.geometry`).
+    A killed run resumes: ``out/.progress.json`` records the attempts made with this simulator config,
+    and a second call with the same settings continues after them (the episodes are the same files).
     """
     from tqdm import tqdm
 
@@ -133,7 +136,23 @@ def generate_demos(
     reasons: Counter = Counter()
     ok, attempts, seconds, t0 = 0, 0, 0.0, time.perf_counter()
     geo_seconds, steps = 0.0, 0
-    bar = tqdm(total=episodes, desc=f"{sim.name}/{sim.config.task}", unit="demo", disable=not progress)
+    identity = {"simulator": sim.name, "config": sim.config.model_dump(mode="json"), "first_seed": first_seed}
+    identity["geometry"] = bool(geometry)
+    progress_file = out / ".progress.json"
+    if progress_file.is_file():
+        done = json.loads(progress_file.read_text())
+        if done.get("identity") == identity and all(
+            (out / f"episode_{i:04d}.hdf5").is_file() for i in range(done["ok"])
+        ):
+            ok, attempts, seconds = done["ok"], done["attempts"], done["seconds"]
+            geo_seconds, steps, reasons = done["geo_seconds"], done["steps"], Counter(done["reasons"])
+    bar = tqdm(
+        total=episodes,
+        initial=min(ok, episodes),
+        desc=f"{sim.name}/{sim.config.task}",
+        unit="demo",
+        disable=not progress,
+    )
     while ok < episodes and attempts < max_attempts:
         roll = run_expert(sim, first_seed + attempts, record=True, geometry=geometry)
         attempts += 1
@@ -147,6 +166,8 @@ def generate_demos(
         else:
             reasons[roll.reason.split(":")[0]] += 1
         bar.set_postfix(attempts=attempts, rate=f"{ok / attempts:.0%}")
+        state = {"ok": ok, "attempts": attempts, "seconds": seconds, "geo_seconds": geo_seconds, "steps": steps}
+        write_json(progress_file, {"identity": identity, **state, "reasons": dict(reasons)})
     bar.close()
     total = time.perf_counter() - t0
     summary = {
