@@ -22,7 +22,7 @@ prepare stage will call) and, against it:
     nice .venv/bin/python benchmarks/flow_accuracy.py --out docs/flow-accuracy.json    # the reported run
     .venv/bin/python benchmarks/flow_accuracy.py --quick                               # checks it runs
 
-One torch/OpenCV thread throughout; timings are CPU seconds of this process.
+One torch/OpenCV/BLAS thread throughout; timings are CPU seconds of this process.
 """
 
 from __future__ import annotations
@@ -37,6 +37,10 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# one BLAS thread too (before numpy loads): OpenBLAS's idle threads spin after a call and their CPU
+# time lands on whatever is timed next (here DIS ultrafast/fast read 10x their cost without this)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 
@@ -152,7 +156,9 @@ def photometric(frames: np.ndarray, flow: np.ndarray) -> np.ndarray:
     xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     out = np.empty(flow.shape[:3], np.float32)
     for i, f in enumerate(flow):
-        back = cv2.remap(frames[i + 1], xs + f[..., 0], ys + f[..., 1], cv2.INTER_LINEAR, cv2.BORDER_REPLICATE)
+        back = cv2.remap(
+            frames[i + 1], xs + f[..., 0], ys + f[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
         out[i] = np.abs(back.astype(np.float32) - frames[0]).mean(-1)
     return out
 

@@ -172,7 +172,9 @@ def _photometric(frames, flows, masks):
     xs, ys = np.meshgrid(np.arange(S, dtype=np.float32), np.arange(S, dtype=np.float32))
     err = []
     for i, (flow, mask) in enumerate(zip(flows, masks)):
-        back = cv2.remap(frames[i + 1], xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, cv2.BORDER_REPLICATE)
+        back = cv2.remap(
+            frames[i + 1], xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
         err.append(np.abs(back.astype(np.float32) - frames[0]).mean(-1)[mask])
     return float(np.concatenate(err).mean())
 
@@ -189,7 +191,7 @@ def test_exact_flow_warps_frame_i_back_to_frame_0_better_than_dis(scene):
     exact_all, dis_all = _photometric(frames, ex.flow, ex.valid), _photometric(frames, dis, ex.valid)
     exact_mov, dis_mov = _photometric(frames, ex.flow, moving), _photometric(frames, dis, moving)
     zero_mov = _photometric(frames, np.zeros_like(dis), moving)
-    # measured at 64 px: aloha 2.3 vs 3.0 (valid), 33 vs 48 (moving); robosuite 2.9 vs 3.8, 31 vs 41
+    # measured at 64 px: aloha 1.4 vs 2.6 (valid), 33 vs 48 (moving); robosuite 2.6 vs 3.7, 31 vs 41
     assert exact_all < 0.85 * dis_all, (exact_all, dis_all)
     assert exact_mov < 0.85 * dis_mov < 0.85 * zero_mov, (exact_mov, dis_mov, zero_mov)
     # and where the exact flow sends a moving pixel, frame i shows another body far less often
