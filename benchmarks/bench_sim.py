@@ -1,17 +1,29 @@
-"""Benchmark the simulators: steps/s with and without rendering, seconds per successful demo, IK solves/s.
+"""Benchmark the simulators and closed-loop evaluation; every figure is a ratio to a baseline measured here.
 
-For each simulator (aloha transfer-cube, robosuite two-arm-lift):
-1. control steps/s holding the arms still, without rendering and with one camera at ``--size``
-   (the ratio rendered/unrendered says what the camera costs);
-2. seconds per successful scripted demonstration at ``--size`` (attempts that fail count too);
-and for the embodiments (aloha, panda-pair):
-3. IK solves/s of the batched pytorch-kinematics IK at batch 1 and ``--batch``, and of the
-   per-step MuJoCo damped-least-squares IK the experts use, for comparison.
+Sections (``--only`` picks some; all by default):
+- ``steps``: control steps/s of aloha transfer-cube and robosuite two-arm-lift holding the arms
+  still, physics only (``render: false``, the baseline) and with the camera at ``--size``; the
+  figure is rendered/physics time per step. Measured in this tree and, with ``--baseline REV``
+  (default: the commit before the render work), in that commit checked out with ``git worktree``,
+  each in its own process, alternating round by round so both see the same load.
+- ``render``: where a robosuite frame's time goes: the render call at 16/64/256 px, the same
+  without MuJoCo's floor-reflection pass (a diagnostic: it changes the image), triangles drawn,
+  and the physics step beside it.
+- ``closed-loop``: ``cogrobot eval`` of one policy, serial (``--workers 1``, the baseline) and with
+  ``--workers N`` on the same seeds: episodes/s end to end (worker start-up included) and in the
+  steady state (the first result of each worker excluded), their ratio, and whether the two give
+  identical per-episode results. The policy is ``--policy PATH`` or an untrained diffusion policy
+  of the default size (its rollouts are arbitrary but cost what a trained one costs).
+- ``demos``: seconds per successful scripted demonstration; ``ik``: IK solves/s of the
+  embodiments' batched IK (batch 1 and ``--batch``) against the experts' per-step MuJoCo IK.
 
-    .venv/bin/python benchmarks/bench_sim.py           # the reported numbers
-    .venv/bin/python benchmarks/bench_sim.py --quick   # few steps: checks it runs
+Figures are medians of ``--rounds`` rounds (min-max of the ratios beside them); wall time is the
+figure, CPU time of the process (llvmpipe's threads included) is printed beside it, being less
+sensitive to other processes on a shared machine. The CPU model and load are printed first.
 
-Run it on an idle machine; on a shared CPU only the ratios measured within one run mean something.
+    nice .venv/bin/python benchmarks/bench_sim.py                        # everything, 3 rounds
+    nice .venv/bin/python benchmarks/bench_sim.py --only closed-loop --workers 2 4 8
+    .venv/bin/python benchmarks/bench_sim.py --quick --rounds 1          # checks that it runs
 """
 
 from __future__ import annotations
@@ -19,30 +31,266 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from contextlib import contextmanager
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+ROOT = Path(__file__).resolve().parent.parent
+BASELINE = "74aef66"  # the commit before the render and parallel-evaluation work (issue 14, item 5)
 SIMS = {"aloha": "transfer-cube", "robosuite": "two-arm-lift"}
 EMBODIMENTS = {"aloha": "aloha", "panda-pair": "robosuite"}
+SECTIONS = ("steps", "render", "closed-loop", "demos", "ik")
 
 
-def steps_per_second(name: str, task: str, render: bool, size: int, steps: int) -> float:
+def machine() -> dict:
+    model = platform.processor() or "?"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.partition(":")[2].strip()
+                break
+    except OSError:
+        pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count()
+    return {"cpu": model, "cores": cores, "load_avg": [round(x, 2) for x in os.getloadavg()], "nice": os.nice(0)}
+
+
+def med(values) -> float:
+    return statistics.median(values)
+
+
+# ------------------------------------------------------------------------------------- steps
+def step_times(sim, steps: int) -> tuple[float, float]:
+    """(wall ms, CPU ms) per control step holding the arms still."""
+    hold = sim.reset(0).qpos.copy()
+    sim.step(hold)
+    t, c = time.perf_counter(), time.process_time()
+    for _ in range(steps):
+        sim.step(hold)
+    return (time.perf_counter() - t) / steps * 1e3, (time.process_time() - c) / steps * 1e3
+
+
+def steps_worker(args) -> None:
+    """In the tree on ``sys.path``: physics-only and rendered ms per step of each simulator, one round."""
+    import cogrobot
     from cogrobot.registry import get_registry
 
-    sim = get_registry().build("simulator", name, {"task": task, "render": render, "image_size": size})
+    out = {"code": str(Path(cogrobot.__file__).parent.parent), "sims": {}}
+    for name, task in SIMS.items():
+        sims = {r: get_registry().build("simulator", name, {"task": task, "render": r, "image_size": args.size})
+                for r in (False, True)}  # fmt: skip
+        try:
+            physics, rendered = step_times(sims[False], args.steps), step_times(sims[True], args.steps)
+        finally:
+            for s in sims.values():
+                s.close()
+        out["sims"][name] = {"physics_ms": physics[0], "physics_cpu_ms": physics[1],
+                             "render_ms": rendered[0], "render_cpu_ms": rendered[1]}  # fmt: skip
+    Path(args.worker).write_text(json.dumps(out))
+
+
+def run_tree(root: Path, args, tag: str) -> dict:
+    out = Path(tempfile.mkstemp(prefix=f"bench-sim-{tag}-", suffix=".json")[1])
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(out)]
+    cmd += ["--size", str(args.size), "--steps", str(args.steps)]
+    subprocess.run(cmd, check=True, cwd=root, env={**os.environ, "PYTHONPATH": str(root)})
+    result = json.loads(out.read_text())
+    out.unlink()
+    if Path(result["code"]).resolve() != root.resolve():
+        raise RuntimeError(f"the {tag} worker imported cogrobot from {result['code']}, not {root}")
+    return result["sims"]
+
+
+def bench_steps(args) -> dict:
+    base, tmp = None, None
+    if args.baseline != "none":
+        tmp = Path(tempfile.mkdtemp(prefix="sim-base-"))
+        base = tmp / "tree"
+        subprocess.run(["git", "worktree", "add", "--detach", str(base), args.baseline], cwd=ROOT, check=True,
+                       capture_output=True)  # fmt: skip
+        print(f"baseline {args.baseline} checked out in {base}")
+    rounds = []
     try:
-        obs = sim.reset(0)
-        hold = obs.qpos.copy()
-        sim.step(hold)
-        t = time.perf_counter()
-        for _ in range(steps):
-            sim.step(hold)
-        return steps / (time.perf_counter() - t)
+        for i in range(args.rounds):
+            trees = [("new", ROOT)] + ([("base", base)] if base else [])
+            rounds.append({tag: run_tree(root, args, tag) for tag, root in (trees if i % 2 else trees[::-1])})
     finally:
-        sim.close()
+        if tmp is not None:
+            subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=ROOT, check=False)
+            subprocess.run(["rm", "-rf", str(tmp)], check=False)
+    result = {}
+    for name in SIMS:
+        print(f"\n{name} at {args.size} px, ms per control step, medians of {len(rounds)} rounds "
+              f"(ratio: rendered / physics only, the baseline, measured in the same process)")  # fmt: skip
+        print("| tree | physics ms | rendered ms | rendered/physics | min-max | physics cpu ms | rendered cpu ms |")
+        print("|---|---|---|---|---|---|---|")
+        result[name] = {}
+        for tag in ("base", "new") if base else ("new",):
+            rows = [r[tag][name] for r in rounds]
+            ratios = [r["render_ms"] / r["physics_ms"] for r in rows]
+            cpu_ratios = [r["render_cpu_ms"] / r["physics_cpu_ms"] for r in rows]
+            fig = {k: med(r[k] for r in rows) for k in rows[0]}
+            fig.update(ratio=med(ratios), ratios=ratios, cpu_ratio=med(cpu_ratios))
+            print(f"| {tag} | {fig['physics_ms']:.1f} | {fig['render_ms']:.1f} | {fig['ratio']:.2f} | "
+                  f"{min(ratios):.2f}-{max(ratios):.2f} | {fig['physics_cpu_ms']:.1f} | {fig['render_cpu_ms']:.1f} "
+                  f"(x{fig['cpu_ratio']:.2f}) |")  # fmt: skip
+            result[name][tag] = fig
+    return result
 
 
+# ------------------------------------------------------------------------------------ render
+def render_ms(sim, reflect: bool, reps: int) -> float:
+    """CPU ms of one robosuite render call (draw + read back) of the simulator's camera, reflection on or off."""
+    import mujoco
+
+    flags, size = sim.env.sim._render_context_offscreen.scn.flags, sim.config.image_size
+    flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(reflect)
+    c = time.process_time()
+    for _ in range(reps):
+        sim.env.sim.render(camera_name=sim.config.camera, width=size, height=size)
+    flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 1
+    return (time.process_time() - c) / reps * 1e3
+
+
+def bench_render(args) -> dict:
+    """Where a robosuite frame's time goes (this tree): size, the reflection pass, triangles, physics."""
+    import mujoco
+
+    from cogrobot.registry import get_registry
+
+    reps = 3 if args.quick else 20
+    out = {}
+    physics = get_registry().build("simulator", "robosuite", {"render": False})
+    try:
+        out["physics_ms"] = med(step_times(physics, args.steps)[1] for _ in range(args.rounds))
+    finally:
+        physics.close()
+    for size in (16, args.size, 256):
+        sim = get_registry().build("simulator", "robosuite", {"image_size": size})
+        try:
+            sim.reset(0)
+            ctx = sim.env.sim._render_context_offscreen
+            rounds = [(render_ms(sim, True, reps), render_ms(sim, False, reps)) for _ in range(args.rounds)]
+            m = sim.model
+            faces = sum(int(m.mesh_facenum[m.geom_dataid[g.objid]]) for g in ctx.scn.geoms[: ctx.scn.ngeom]
+                        if g.type == mujoco.mjtGeom.mjGEOM_MESH and g.objtype == mujoco.mjtObj.mjOBJ_GEOM)  # fmt: skip
+            out[size] = {"render_cpu_ms": med(r[0] for r in rounds), "no_reflection_cpu_ms": med(r[1] for r in rounds),
+                         "mesh_triangles": faces, "geoms": ctx.scn.ngeom}  # fmt: skip
+            del ctx  # robosuite frees its render context when the last reference goes: not after close
+        finally:
+            sim.close()
+    print(f"\nrobosuite two-arm-lift: one render call (CPU ms, medians of {args.rounds} rounds); physics step "
+          f"{out['physics_ms']:.1f} ms CPU")  # fmt: skip
+    print("| size | render ms | render / physics step | without the floor reflection (changes the image) | "
+          "mesh triangles drawn |")  # fmt: skip
+    print("|---|---|---|---|---|")
+    for size in (16, args.size, 256):
+        r = out[size]
+        print(f"| {size} | {r['render_cpu_ms']:.1f} | {r['render_cpu_ms'] / out['physics_ms']:.2f} | "
+              f"{r['no_reflection_cpu_ms']:.1f} ({r['no_reflection_cpu_ms'] / r['render_cpu_ms']:.2f}) | "
+              f"{r['mesh_triangles']} x 2 passes |")  # fmt: skip
+    return out
+
+
+# ------------------------------------------------------------------------------- closed loop
+def untrained_policy(sim_name: str, folder: Path, quick: bool) -> Path:
+    from cogrobot import checkpoint
+    from cogrobot.policy.model import TINY
+    from cogrobot.registry import get_registry
+
+    registry = get_registry()
+    sim = registry.build("simulator", sim_name, {"render": False})
+    dim = sim.layout.dim
+    sim.close()
+    params = dict(TINY) if quick else {}
+    return checkpoint.save(registry.build("policy", "diffusion-policy", params, action_dim=dim, state_dim=dim), folder)
+
+
+@contextmanager
+def arrival_times():
+    """A list that fills with the time each episode's result reaches ``collect`` (wrapped meanwhile: both
+    the serial ``evaluate`` and ``evaluate_trained``'s worker path hand their results to it)."""
+    from cogrobot.control import closed_loop, trained
+
+    arrivals, collect = [], closed_loop.collect
+
+    def stamped(results, *a, **k):
+        def each():
+            for item in results:
+                arrivals.append(time.perf_counter())
+                yield item
+
+        return collect(each(), *a, **k)
+
+    closed_loop.collect = trained.collect = stamped
+    try:
+        yield arrivals
+    finally:
+        closed_loop.collect = trained.collect = collect
+
+
+def one_eval(args, policy: Path, workers: int) -> dict:
+    """Wall time, result arrival times and episode details of one ``cogrobot eval``."""
+    from cogrobot.config import ClosedLoopConfig
+    from cogrobot.control.trained import evaluate_trained
+    from cogrobot.registry import get_registry
+
+    cfg = ClosedLoopConfig(seeds=args.seeds, runs=args.runs, max_steps=args.max_steps, animations=0)
+    sim = {"task": SIMS[args.eval_sim], "image_size": args.size}
+    with arrival_times() as arrivals, tempfile.TemporaryDirectory() as out:
+        t = time.perf_counter()
+        summary, _ = evaluate_trained(
+            get_registry(), args.eval_sim, sim, policy, args.planner, cfg, out, workers=workers, progress=False
+        )
+        wall = time.perf_counter() - t
+    n = len(arrivals)
+    warm = min(workers, n - 1)  # each worker's first result carries its start-up
+    steady = (n - warm) / (arrivals[-1] - arrivals[warm - 1]) if n > warm > 0 else float("nan")
+    details = summary["episodes_detail"]
+    return {"episodes_per_s": n / wall, "steady_episodes_per_s": steady, "wall_s": wall, "details": details,
+            "steps": sum(e["steps"] for e in details)}  # fmt: skip
+
+
+def bench_closed_loop(args) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        policy = Path(args.policy) if args.policy else untrained_policy(args.eval_sim, Path(tmp) / "policy", args.quick)
+        print(f"\nclosed loop: {args.eval_sim} {SIMS[args.eval_sim]} at {args.size} px, {args.seeds} seeds x "
+              f"{args.runs} runs x {args.max_steps} steps, policy {args.policy or 'untrained diffusion-policy'}, "
+              f"planner {args.planner}; baseline: the serial evaluation (--workers 1), same seeds")  # fmt: skip
+        rounds = []
+        for i in range(args.rounds):
+            modes = [1, *args.workers]
+            rounds.append({w: one_eval(args, policy, w) for w in (modes if i % 2 == 0 else modes[::-1])})
+            print(f"round {i + 1}/{args.rounds}: " + ", ".join(
+                f"{w} workers {r['episodes_per_s']:.3f} ep/s ({r['wall_s']:.0f} s)" for w, r in rounds[-1].items()),
+                flush=True)  # fmt: skip
+    out = {}
+    print("| workers | episodes/s | x serial | min-max | steady-state episodes/s | x serial | identical episodes |")
+    print("|---|---|---|---|---|---|---|")
+    for w in [1, *args.workers]:
+        e2e = [r[w]["episodes_per_s"] / r[1]["episodes_per_s"] for r in rounds]
+        steady = [r[w]["steady_episodes_per_s"] / r[1]["steady_episodes_per_s"] for r in rounds]
+        same = all(r[w]["details"] == r[1]["details"] for r in rounds)
+        out[w] = {"episodes_per_s": med(r[w]["episodes_per_s"] for r in rounds), "ratio": med(e2e), "ratios": e2e,
+                  "steady_episodes_per_s": med(r[w]["steady_episodes_per_s"] for r in rounds),
+                  "steady_ratio": med(steady), "identical_to_serial": same}  # fmt: skip
+        print(f"| {w} | {out[w]['episodes_per_s']:.3f} | {med(e2e):.2f} | {min(e2e):.2f}-{max(e2e):.2f} | "
+              f"{out[w]['steady_episodes_per_s']:.3f} | {med(steady):.2f} | {same} |")  # fmt: skip
+    return out
+
+
+# ------------------------------------------------------------------------------- demos and IK
 def seconds_per_demo(name: str, task: str, size: int, demos: int) -> dict:
     from cogrobot.registry import get_registry
     from cogrobot.sim.demos import run_expert
@@ -97,28 +345,50 @@ def ik_rates(emb_name: str, sim_name: str, batch: int, reps: int) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="Few steps and one demo: checks the script runs.")
+    p.add_argument("--quick", action="store_true", help="Few steps, tiny workloads: checks the script runs.")
+    p.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="Sections to run.")
+    p.add_argument("--rounds", type=int, default=3, help="Rounds per figure (medians over them).")
     p.add_argument("--size", type=int, default=64, help="Camera image size.")
+    p.add_argument("--steps", type=int, default=None, help="Control steps per steps/s measurement (default 100).")
+    p.add_argument("--baseline", default=BASELINE, help="Commit for the steps section's old-vs-new, or 'none'.")
+    p.add_argument("--workers", type=int, nargs="+", default=[2], help="Worker counts to compare with serial.")
+    p.add_argument("--eval-sim", default="aloha", choices=list(SIMS), help="Simulator of the closed-loop runs.")
+    p.add_argument("--policy", default=None, help="Trained policy for the closed-loop runs (default: untrained).")
+    p.add_argument("--planner", default=None, help="Planner for a goal-conditioned --policy (RUN or oracle).")
+    p.add_argument("--seeds", type=int, default=None, help="Closed-loop seeds (default 10).")
+    p.add_argument("--runs", type=int, default=2, help="Closed-loop runs per seed.")
+    p.add_argument("--max-steps", type=int, default=None, help="Closed-loop steps per episode (default 100).")
     p.add_argument("--batch", type=int, default=256, help="Batch size of the batched IK measurement.")
+    p.add_argument("--json", default=None, help="Also write the results to this JSON file.")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
-    steps, demos, reps = (10, 1, 2) if args.quick else (200, 5, 10)
-    batch = min(args.batch, 16) if args.quick else args.batch
-    result = {"size": args.size, "quick": args.quick, "simulators": {}, "ik": {}}
-    for name, task in SIMS.items():
-        bare = steps_per_second(name, task, False, args.size, steps)
-        rendered = steps_per_second(name, task, True, args.size, steps)
-        result["simulators"][name] = {
-            "task": task,
-            "steps_per_s_no_render": bare,
-            "steps_per_s_render": rendered,
-            "render_over_no_render": rendered / bare,
-            **seconds_per_demo(name, task, args.size, demos),
-        }
-        print(json.dumps({name: result["simulators"][name]}), flush=True)
-    for emb, sim in EMBODIMENTS.items():
-        result["ik"][emb] = ik_rates(emb, sim, batch, reps)
-        print(json.dumps({emb: result["ik"][emb]}), flush=True)
-    print(json.dumps(result, indent=2))
+    args.steps = args.steps or (10 if args.quick else 100)
+    args.seeds = args.seeds or (2 if args.quick else 10)
+    args.max_steps = args.max_steps or (10 if args.quick else 100)
+    if args.worker:
+        return steps_worker(args)
+    if "closed-loop" in args.only:
+        # diffusers imports triton, whose LLVM segfaults on import once Mesa's llvmpipe (another LLVM) is
+        # loaded; the other order is fine: the policies' import comes before any simulator renders
+        import diffusers  # noqa: F401
+    info = machine()
+    print(f"cpu: {info['cpu']}, {info['cores']} cores; load average {info['load_avg']}, nice {info['nice']}")
+    result = {"machine": info, "size": args.size, "rounds": args.rounds, "quick": args.quick}
+    if "steps" in args.only:
+        result["steps"] = bench_steps(args)
+    if "render" in args.only:
+        result["render"] = bench_render(args)
+    if "closed-loop" in args.only:
+        result["closed_loop"] = bench_closed_loop(args)
+    if "demos" in args.only:
+        result["demos"] = {n: seconds_per_demo(n, t, args.size, 1 if args.quick else 5) for n, t in SIMS.items()}
+        print("\n" + json.dumps({"seconds_per_demo": result["demos"]}), flush=True)
+    if "ik" in args.only:
+        batch, reps = (min(args.batch, 16), 2) if args.quick else (args.batch, 10)
+        result["ik"] = {emb: ik_rates(emb, sim, batch, reps) for emb, sim in EMBODIMENTS.items()}
+        print(json.dumps({"ik": result["ik"]}), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1, default=str))
 
 
 if __name__ == "__main__":

@@ -151,3 +151,103 @@ def test_eval_table_from_eval_json(tmp_path):
     assert (tmp_path / "t.md").read_text() == res.output
     bad = CliRunner().invoke(main, ["eval-table", str(tmp_path / "a"), "--label", "x", "--label", "y"])
     assert bad.exit_code != 0 and "--label given 2 times for 1 evaluations" in bad.output
+
+
+# -- cogrobot eval --workers: episodes in worker processes -----------------------------------------
+PLUGINS = "closed_loop_plugins"  # tests/closed_loop_plugins.py, importable by name in a worker
+
+
+def _registry():
+    from cogrobot.registry import BUILTIN_MODULES, Registry
+
+    return Registry(builtins=(*BUILTIN_MODULES, PLUGINS), entry_points=False)
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+    """An untrained tiny diffusion policy for the 14-joint ALOHA: its rollouts are arbitrary, but deterministic."""
+    from cogrobot import checkpoint
+    from cogrobot.policy.model import TINY
+    from cogrobot.registry import get_registry
+
+    path = tmp_path_factory.mktemp("policy") / "model"
+    checkpoint.save(get_registry().build("policy", "diffusion-policy", TINY, action_dim=14, state_dim=14), path)
+    return path
+
+
+def test_workers_give_exactly_the_serial_results(tiny_policy, tmp_path):
+    """``cogrobot eval --workers 2`` and ``--workers 1``: the same eval.json episodes, the same animation."""
+    from click.testing import CliRunner
+
+    from cogrobot.cli import main
+
+    args = ["eval", "--sim", "aloha", "--task", "transfer-cube", "--policy", str(tiny_policy), "--seeds", "2"]
+    args += ["--runs", "2", "--max-steps", "12", "--animations", "1", "--first-env-seed", "0", "--set", "image_size=16"]
+    runs = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        result = CliRunner().invoke(main, [*args, "--out", str(out), "--workers", str(workers)])
+        assert result.exit_code == 0, result.output
+        summary = json.loads((out / "eval.json").read_text())
+        runs[workers] = (summary, (out / summary["animations"][0]).read_bytes())
+    (serial, gif1), (parallel, gif2) = runs[1], runs[2]
+    assert parallel["workers"] == 2 and serial["workers"] == 1
+    assert parallel["episodes_detail"] == serial["episodes_detail"]
+    digests = {e["actions_sha1"] for e in serial["episodes_detail"]}
+    assert len(digests) == 4 and "" not in digests, "every episode took its own actions"
+    assert parallel["per_seed"] == serial["per_seed"] and parallel["failures"] == serial["failures"]
+    assert gif1 == gif2, "the animation of seed 0 run 0 shows the same frames"
+
+
+def test_a_crashed_worker_fails_its_episode_and_the_rest_go_on(tmp_path):
+    from cogrobot import checkpoint
+    from cogrobot.control.trained import evaluate_trained
+
+    registry = _registry()
+    checkpoint.save(registry.build("policy", "push-forward"), tmp_path / "policy")
+    cfg = ClosedLoopConfig(seeds=3, runs=2, max_steps=12, animations=0, first_env_seed=0)
+    args = (registry, "push-line", {"crash_on": [1000]}, tmp_path / "policy", None, cfg, tmp_path / "eval")
+    summary, _ = evaluate_trained(*args, workers=2, progress=False)
+    by_env = {e["env_seed"]: e for e in summary["episodes_detail"]}
+    assert list(by_env) == [0, 1, 1000, 1001, 2000, 2001]
+    crashed = by_env.pop(1000)
+    assert crashed["reason"] == "WorkerCrashed: the worker process died (exit code 3) during this episode"
+    assert all(e["success"] for e in by_env.values()), "the replacement worker and the other one finished the rest"
+    assert summary["failures"] == {"WorkerCrashed": 1} and summary["successes"] == 5
+    serial, _ = evaluate_trained(*args[:2], {}, *args[3:], workers=1, progress=False)
+    assert [e for e in serial["episodes_detail"] if e["env_seed"] != 1000] == list(by_env.values())
+
+
+def test_workers_that_keep_crashing_fail_the_remaining_episodes(tmp_path):
+    from cogrobot import checkpoint
+    from cogrobot.control.closed_loop import EvalSpec
+    from cogrobot.control.parallel import run_episodes
+
+    registry = _registry()
+    checkpoint.save(registry.build("policy", "push-forward"), tmp_path / "policy")
+    cfg = ClosedLoopConfig(seeds=1, runs=3, max_steps=5, first_env_seed=0)
+    spec = EvalSpec("push-line", {"crash_on": [0, 1, 2]}, str(tmp_path / "policy"))
+    reasons = dict((i, r.reason) for i, r in run_episodes(spec, cfg, 1, registry))  # one worker, one replacement
+    assert reasons[0] == reasons[1] == "WorkerCrashed: the worker process died (exit code 3) during this episode"
+    assert reasons[2] == "WorkerCrashed: no worker left (1 replacements for crashed workers used up)"
+
+
+def test_a_worker_that_cannot_start_stops_the_evaluation_and_early_stops_end_the_workers(tmp_path):
+    import multiprocessing
+
+    from cogrobot import checkpoint
+    from cogrobot.control.closed_loop import EvalSpec
+    from cogrobot.control.parallel import run_episodes
+    from cogrobot.core.errors import ConfigError
+
+    registry = _registry()
+    checkpoint.save(registry.build("policy", "push-forward"), tmp_path / "policy")
+    cfg = ClosedLoopConfig(seeds=2, runs=2, max_steps=12, first_env_seed=0)
+    with pytest.raises(ConfigError, match="asked to fail"):
+        list(run_episodes(EvalSpec("push-line", {"fail_init": True}, str(tmp_path / "policy")), cfg, 2, registry))
+    assert not multiprocessing.active_children()
+    episodes = run_episodes(EvalSpec("push-line", {}, str(tmp_path / "policy")), cfg, 2, registry)
+    index, first = next(episodes)
+    assert first.success and 0 <= index < 4
+    episodes.close()  # what Ctrl-C in the consumer does too: the workers are terminated, none is left behind
+    assert not multiprocessing.active_children()

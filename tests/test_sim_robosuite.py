@@ -31,6 +31,22 @@ def test_same_seed_same_state(sim):
     assert a.qpos.shape == (16,) and sim.layout.dim == 16 and a.image.shape == (48, 48, 3)
 
 
+def test_a_second_environment_closed_beside_it_leaves_its_frames_alone(sim):
+    """Two robosuite simulators in one process: closing one must not spoil the other's renderer."""
+    import gc
+
+    before = sim.reset(5).image
+    other = RobosuiteSim({"image_size": 32, "horizon": 10})
+    assert other.reset(5).image.shape == (32, 32, 3)
+    np.testing.assert_array_equal(sim.reset(5).image, before)  # ours is the current GL context now
+    other.close()
+    del other
+    gc.collect()
+    np.testing.assert_array_equal(sim.reset(5).image, before)
+    unrendered = sim.env._observables  # nothing but the camera is computed: robosuite's other observables are off
+    assert [n for n, o in unrendered.items() if o.is_enabled()] == [f"{sim.config.camera}_image"]
+
+
 def test_frames_are_upright_and_not_blank(sim):
     """Raising the robots' grippers must move the bright gripper pixels up the image."""
     obs = sim.reset(0)

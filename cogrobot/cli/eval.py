@@ -54,6 +54,21 @@ import click
     type=click.Path(file_okay=False),
     help="Output folder (default: <policy run>/eval/<sim>-<task>-<planner>).",
 )
+@click.option(
+    "--workers",
+    default=1,
+    show_default=True,
+    type=click.IntRange(0),
+    help="Processes that run episodes side by side, each with its own simulator, policy and planner "
+    "(0: one per CPU core); the per-episode results are those of --workers 1.",
+)
+@click.option(
+    "--threads",
+    default=1,
+    show_default=True,
+    type=click.IntRange(1),
+    help="Torch threads per episode (results match only between runs with the same count).",
+)
 def eval_cmd(
     sim_name,
     task,
@@ -70,10 +85,13 @@ def eval_cmd(
     first_env_seed,
     sets,
     out,
+    workers,
+    threads,
 ):
     """Reset the simulator per seed (seeds x runs), run the policy closed loop, report success rates."""
     from cogrobot.config import ClosedLoopConfig, apply_sets
-    from cogrobot.control.closed_loop import evaluate_trained
+    from cogrobot.control.parallel import default_workers
+    from cogrobot.control.trained import evaluate_trained
     from cogrobot.registry import get_registry
 
     params = apply_sets({}, sets)
@@ -98,6 +116,8 @@ def eval_cmd(
         out,
         sample_steps=sample_steps,
         frame_interval=frame_interval,
+        workers=min(workers or default_workers(), seeds * runs),
+        threads=threads,
     )
     click.echo(
         json.dumps(

@@ -5,13 +5,21 @@ so every method meets the same initial states (matched seeds). The success rate 
 fraction of successful runs; the report gives the mean and standard deviation across seeds and a
 95% Wilson interval over all episodes. A rollout that raises (planner, policy, simulator) or
 predicts a non-finite action ends as failed with its reason, and the evaluation goes on.
+
+Every episode runs with ``threads`` torch (and OpenCV) threads, one by default: torch's results
+depend on its thread count in the last bits, and an episode's outcome must not depend on how it
+was scheduled. :func:`cogrobot.control.trained.evaluate_trained` (``cogrobot eval``) runs them
+here or in N worker processes (:mod:`cogrobot.control.parallel`), with exactly the same
+per-episode results.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,6 +54,73 @@ class Rollout:
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     frames: list[np.ndarray] = field(default_factory=list)
     plans: list[np.ndarray] = field(default_factory=list)
+    actions_sha1: str = ""  # of the bytes of every action sent to the simulator: equal iff the rollouts are
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """What ``cogrobot eval`` evaluates, as plain picklable values: a worker process rebuilds it from these."""
+
+    sim_name: str
+    sim_params: dict
+    policy_path: str
+    planner_spec: str | None = None
+    sample_steps: int = 10
+    frame_interval: int = 2
+
+    def load_policy(self, registry):
+        from cogrobot.core.errors import ConfigError
+        from cogrobot.rundir import load_policy
+
+        policy = load_policy(self.policy_path, registry)
+        if policy.uses_goal and self.planner_spec in (None, "", "none"):
+            raise ConfigError(f"policy '{policy.name}' is goal-conditioned: give --planner RUN or --planner oracle")
+        return policy
+
+    def build(self, registry, policy=None) -> tuple[Simulator, Callable[[], object], Planner | None]:
+        """(simulator, controller factory, planner or None) through ``registry``, the one way both paths build them.
+
+        ``policy``: the policy :meth:`load_policy` gave, if the caller already holds it. The simulator
+        comes last: diffusers (imported by the policies and generators) loads triton, whose LLVM
+        segfaults on import once a MuJoCo renderer has loaded Mesa's llvmpipe; the other order works.
+        """
+        from cogrobot.control.planner import load_planner
+        from cogrobot.policy.control import RecedingHorizon
+
+        policy = policy if policy is not None else self.load_policy(registry)
+        plan = None
+        if policy.uses_goal:
+            plan = load_planner(
+                self.planner_spec, registry, steps=self.sample_steps, frame_interval=self.frame_interval
+            )
+        return registry.build("simulator", self.sim_name, self.sim_params), lambda: RecedingHorizon(policy), plan
+
+    def planner_label(self, uses_goal: bool) -> str:
+        """How eval.json and the default output folder name the planner: none, oracle or the video run's name."""
+        if not uses_goal or self.planner_spec in (None, "", "none"):
+            return "none"
+        return "oracle" if self.planner_spec == "oracle" else Path(self.planner_spec).name
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Run the block with ``n`` torch and OpenCV threads, then restore the caller's settings."""
+    import cv2
+    import torch
+
+    saved = torch.get_num_threads(), cv2.getNumThreads()
+    torch.set_num_threads(n)
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(saved[0])
+        cv2.setNumThreads(saved[1])
+
+
+def episode_list(cfg: ClosedLoopConfig) -> list[tuple[int, int]]:
+    """(seed, run) of every episode, in protocol order (seed-major): the order of ``episodes_detail``."""
+    return [(seed, run) for seed in range(cfg.seeds) for run in range(cfg.runs)]
 
 
 def rollout(
@@ -60,6 +135,7 @@ def rollout(
     """One episode. ``controller`` is a :class:`cogrobot.policy.control.RecedingHorizon`."""
     env_seed = cfg.first_env_seed + 1000 * seed + run
     out = Rollout(seed, run, env_seed)
+    digest = hashlib.sha1()
     try:
         if planner is not None:  # an oracle rolls out the expert here: not part of the per-step timings
             planner.reset(env_seed, sim)
@@ -82,6 +158,7 @@ def rollout(
             out.seconds["policy"] += time.perf_counter() - t0
             if not np.all(np.isfinite(action)):
                 raise FloatingPointError("policy returned a non-finite action")
+            digest.update(np.ascontiguousarray(action).tobytes())
             t0 = time.perf_counter()
             obs = sim.step(action)
             out.seconds["simulator"] += time.perf_counter() - t0
@@ -94,6 +171,7 @@ def rollout(
     except Exception as exc:  # a failure of any stage fails this episode only
         out.success = False
         out.reason = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    out.actions_sha1 = digest.hexdigest()
     return out
 
 
@@ -126,6 +204,7 @@ def summarize_rollouts(rollouts: list[Rollout], cfg: ClosedLoopConfig) -> dict:
                 "success": r.success,
                 "steps": r.steps,
                 "reason": r.reason,
+                "actions_sha1": r.actions_sha1,
             }
             for r in rollouts
         ],
@@ -151,20 +230,41 @@ def evaluate(
     cfg: ClosedLoopConfig,
     out_dir: str | Path | None = None,
     progress: bool = True,
+    threads: int = 1,
 ) -> dict:
-    """Run ``cfg.seeds x cfg.runs`` rollouts; write ``eval.json`` and animations under ``out_dir``."""
+    """``cfg.seeds x cfg.runs`` rollouts in this process, one after another; ``eval.json`` etc. into ``out_dir``."""
+
+    def serial() -> Iterator[tuple[int, Rollout]]:
+        with torch_threads(threads):
+            controller = make_controller()
+            for i, (seed, run) in enumerate(episode_list(cfg)):
+                yield i, rollout(sim, controller, planner, cfg, seed, run, record=i < cfg.animations)
+
+    return collect(serial(), cfg, out_dir, progress)
+
+
+def collect(
+    results: Iterable[tuple[int, Rollout]],
+    cfg: ClosedLoopConfig,
+    out_dir: str | Path | None = None,
+    progress: bool = True,
+    desc: str = "rollouts",
+) -> dict:
+    """Gather ``(episode index, rollout)`` pairs in any order with a progress bar; summarise in protocol order."""
     from tqdm import tqdm
 
-    controller = make_controller()
-    rollouts = []
-    bar = tqdm(total=cfg.seeds * cfg.runs, desc="rollouts", unit="ep", disable=not progress)
-    for seed in range(cfg.seeds):
-        for run in range(cfg.runs):
-            r = rollout(sim, controller, planner, cfg, seed, run, record=len(rollouts) < cfg.animations)
-            rollouts.append(r)
+    n = cfg.seeds * cfg.runs
+    rollouts: list[Rollout | None] = [None] * n
+    done: list[bool] = []
+    with tqdm(total=n, desc=desc, unit="ep", disable=not progress) as bar:
+        for i, r in results:
+            rollouts[i] = r
+            done.append(r.success)
             bar.update(1)
-            bar.set_postfix(success=f"{np.mean([x.success for x in rollouts]):.2f}")
-    bar.close()
+            bar.set_postfix(success=f"{np.mean(done):.2f}")
+    missing = [i for i, r in enumerate(rollouts) if r is None]
+    if missing:
+        raise RuntimeError(f"closed-loop evaluation ended without {len(missing)} of its {n} episodes")
     summary = summarize_rollouts(rollouts, cfg)
     if out_dir is not None:
         write_outputs(Path(out_dir), rollouts[: cfg.animations], summary)
@@ -210,49 +310,6 @@ def write_outputs(out_dir: Path, recorded: list[Rollout], summary: dict) -> None
     return summary
 
 
-def evaluate_trained(
-    registry,
-    sim_name: str,
-    sim_params: dict,
-    policy_path: str | Path,
-    planner_spec: str | None,
-    cfg: ClosedLoopConfig,
-    out: str | Path | None = None,
-    *,
-    sample_steps: int = 10,
-    frame_interval: int = 2,
-) -> tuple[dict, Path]:
-    """``cogrobot eval``: a trained policy (with its planner) closed loop in simulator ``sim_name``.
-
-    ``planner_spec`` is a video run directory, ``oracle`` or None (see :func:`~cogrobot.control.planner.load_planner`);
-    a goal-conditioned policy needs one, others ignore it. Writes ``eval.json``, animations and report.html
-    into ``out`` (default: the policy run's ``eval/<sim>-<task>-<planner>``); returns the summary and ``out``.
-    """
-    from cogrobot.control.planner import load_planner
-    from cogrobot.core.errors import ConfigError
-    from cogrobot.policy.control import RecedingHorizon
-    from cogrobot.rundir import RunDir, load_policy
-
-    policy = load_policy(policy_path, registry)
-    plan = load_planner(planner_spec, registry, steps=sample_steps, frame_interval=frame_interval)
-    if policy.uses_goal and plan is None:
-        raise ConfigError(f"policy '{policy.name}' is goal-conditioned: give --planner RUN or --planner oracle")
-    if not policy.uses_goal:
-        plan = None
-    sim = registry.build("simulator", sim_name, sim_params)
-    try:
-        label = "none" if plan is None else ("oracle" if planner_spec == "oracle" else Path(planner_spec).name)
-        out = Path(out) if out else RunDir(policy_path).eval_dir(f"{sim_name}-{sim.config.task}-{label}")
-        summary = evaluate(sim, lambda: RecedingHorizon(policy), plan, cfg, out)
-        summary.update(
-            policy=str(policy_path), planner=label, policy_type=policy.name, simulator=sim_name, task=sim.config.task
-        )
-    finally:
-        sim.close()
-    write_json(out / "eval.json", summary)
-    return summary, out
-
-
 def read_eval_summary(path: str | Path) -> dict:
     """An ``eval.json`` written by :func:`evaluate_trained` (or the folder holding it)."""
     from cogrobot.core.errors import ConfigError
@@ -269,9 +326,11 @@ def read_eval_summary(path: str | Path) -> dict:
 
 __all__ = [
     "ClosedLoopConfig",
+    "EvalSpec",
     "Rollout",
+    "collect",
+    "episode_list",
     "evaluate",
-    "evaluate_trained",
     "read_eval_summary",
     "rollout",
     "success_table",

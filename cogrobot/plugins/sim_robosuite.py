@@ -7,7 +7,8 @@ to robosuite's JOINT_POSITION controller in ``absolute`` mode; a gripper opening
 becomes robosuite's gripper command 1 - 2g (-1 opens, +1 closes, 0 holds).
 
 Images come from one camera at ``image_size`` x ``image_size``, the right way up (robosuite's
-``IMAGE_CONVENTION = "opencv"``). The experts for each task are in ``cogrobot.sim.robosuite_experts``.
+``IMAGE_CONVENTION = "opencv"``); robosuite's other observables are switched off (nothing reads
+them). The experts for each task are in ``cogrobot.sim.robosuite_experts``.
 """
 
 from __future__ import annotations
@@ -139,6 +140,11 @@ class RobosuiteSim(Simulator):
             ctx.gl_ctx.make_current()
             ctx.con.free()
             ctx._set_mujoco_context_and_buffers()
+        # robosuite updates ~26 proprioceptive and object observables at every physics substep (25 per
+        # control step); nothing here reads them (state comes from data.qpos): only the camera stays on
+        for name in self.env.observation_names:
+            if name != f"{cfg.camera}_image":
+                self.env.modify_observable(name, "enabled", False)
         robots = self.env.robots
         #: arm name -> (robot, robosuite arm name)
         self.arms = (
@@ -184,6 +190,7 @@ class RobosuiteSim(Simulator):
     def reset(self, seed: int) -> Observation:
         # reseed in place: robosuite's placement samplers and robot init noise hold this same generator
         self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        self._make_current()
         self._obs = self.env.reset()
         self.failure, self._steps = None, 0
         self._warnings = self._warning_count()
@@ -203,6 +210,7 @@ class RobosuiteSim(Simulator):
             if self._grip[side] is not None:
                 d[robot.get_gripper_name(arm)] = 1.0 - 2.0 * np.clip(parts[f"{side}_gripper"], 0.0, 1.0)
         vec = np.concatenate([d.pop("robot").create_action_vector(d) for d in per_robot.values()])
+        self._make_current()
         try:
             self._obs, _, _, _ = self.env.step(vec)
         except Exception as exc:  # MuJoCo raises on a diverged state
@@ -256,7 +264,19 @@ class RobosuiteSim(Simulator):
         return scene_geometry(self.model, self.data, views, self._body_names)
 
     def close(self) -> None:
+        if self.config.render and self.env.sim._render_context_offscreen is not None:
+            ctx = self.env.sim._render_context_offscreen
+            # robosuite frees its MuJoCo render context in whichever GL context is current: another
+            # environment's, whose meshes and buffers went with it. Free ours while ours is current.
+            ctx.gl_ctx.make_current()
+            ctx.con.free()
         self.env.close()
+
+    def _make_current(self) -> None:
+        """Make this simulator's GL context current: robosuite renders into whichever is, and freeing another
+        robosuite environment's context leaves none (its frames were then garbage)."""
+        if self.config.render:
+            self.env.sim._render_context_offscreen.gl_ctx.make_current()
 
     # -- state the experts and embodiments use ------------------------------------------------
     def _warning_count(self) -> int:

@@ -1,0 +1,62 @@
+"""``cogrobot eval``: a trained policy (with its planner) closed loop in a simulator, here or in worker processes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cogrobot.config.evaluation import ClosedLoopConfig
+from cogrobot.control.closed_loop import EvalSpec, collect, evaluate
+from cogrobot.control.parallel import run_episodes, start_server
+from cogrobot.io import write_json
+
+
+def evaluate_trained(
+    registry,
+    sim_name: str,
+    sim_params: dict,
+    policy_path: str | Path,
+    planner_spec: str | None,
+    cfg: ClosedLoopConfig,
+    out: str | Path | None = None,
+    *,
+    sample_steps: int = 10,
+    frame_interval: int = 2,
+    workers: int = 1,
+    threads: int = 1,
+    progress: bool = True,
+) -> tuple[dict, Path]:
+    """``cogrobot eval``: a trained policy (with its planner) closed loop in simulator ``sim_name``.
+
+    ``planner_spec`` is a video run directory, ``oracle`` or None (see :func:`~cogrobot.control.planner.load_planner`);
+    a goal-conditioned policy needs one, others ignore it. Writes ``eval.json``, animations and report.html
+    into ``out`` (default: the policy run's ``eval/<sim>-<task>-<planner>``); returns the summary and ``out``.
+    ``workers`` > 1 runs the episodes in that many processes (:func:`cogrobot.control.parallel.run_episodes`),
+    each with ``threads`` torch threads; the per-episode results are those of ``workers=1``.
+    """
+    from cogrobot.rundir import RunDir
+
+    if workers > 1:
+        start_server()  # its imports run while this process loads the policy
+    spec = EvalSpec(sim_name, dict(sim_params), str(policy_path), planner_spec, sample_steps, frame_interval)
+    policy = spec.load_policy(registry)  # fails here, before any worker starts, on a bad path or missing planner
+    task = getattr(registry.get("simulator", sim_name).parse_config(sim_params), "task", "default")
+    label, kind = spec.planner_label(policy.uses_goal), policy.name
+    out = Path(out) if out else RunDir(policy_path).eval_dir(f"{sim_name}-{task}-{label}")
+    if workers > 1:
+        del policy  # each worker loads its own
+        results = run_episodes(spec, cfg, workers, registry, threads=threads)
+        summary = collect(results, cfg, out, progress, desc=f"rollouts ({workers} workers)")
+    else:
+        sim, make_controller, plan = spec.build(registry, policy)
+        try:
+            summary = evaluate(sim, make_controller, plan, cfg, out, progress, threads=threads)
+        finally:
+            sim.close()
+    summary.update(
+        policy=str(policy_path), planner=label, policy_type=kind, simulator=sim_name, task=task, workers=workers
+    )
+    write_json(out / "eval.json", summary)
+    return summary, out
+
+
+__all__ = ["evaluate_trained"]
