@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cogrobot import __version__
+from cogrobot import __version__, runtime
 from cogrobot.config import RunConfig, read_yaml
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.io import read_json, write_json, write_text
@@ -318,6 +318,7 @@ def environment() -> dict[str, Any]:
         import torch
 
         env["torch_threads"] = torch.get_num_threads()
+        env["runtime"] = runtime.describe()  # CPU model and flags (AVX-512, bf16, AMX), thread policy
         env["cuda"] = torch.cuda.is_available()
         if env["cuda"]:
             env["gpus"] = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]

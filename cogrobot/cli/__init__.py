@@ -4,17 +4,26 @@ so ``--help`` stays fast.
 The CLI is the edge where the plugin registry is looked up (``get_registry()``) and handed down; a
 command parses its options, calls one library function and prints. Every
 :class:`~cogrobot.core.errors.CogrobotError` is printed as one line and exits 2.
+
+Global options (before the subcommand) set how the process uses the CPU, through
+:mod:`cogrobot.runtime`: ``--threads N`` (or ``COGROBOT_THREADS``; default: the cores other
+processes leave free, re-checked while training) and ``--compile auto|on|off`` (or
+``COGROBOT_COMPILE``). OpenMP's wait policy is set here, before torch loads.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
-import click
+from cogrobot import __version__, runtime
 
-from cogrobot import __version__
-from cogrobot.core.errors import CogrobotError
+runtime.prepare_environment()  # OpenMP reads its variables once, when torch loads it
+
+import click  # noqa: E402
+
+from cogrobot.core.errors import CogrobotError  # noqa: E402
 
 #: subcommand -> "module:attribute" of its click command.
 COMMANDS = {
@@ -46,14 +55,36 @@ class LazyGroup(click.Group):
         return getattr(importlib.import_module(module), attr)
 
     def invoke(self, ctx):
+        saved = runtime.snapshot()  # a command run inside another program (tests) leaves its threads as they were
         try:
             return super().invoke(ctx)
         except CogrobotError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(exc.exit_code)
+        finally:
+            runtime.restore(saved)
 
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="cogrobot")
-def main():
+@click.option(
+    "--threads",
+    type=click.IntRange(min=1),
+    default=None,
+    envvar=runtime.THREADS_ENV,
+    help="Torch threads for every command (default: the cores other processes leave free, re-checked while "
+    "training; also COGROBOT_THREADS).",
+)
+@click.option(
+    "--compile",
+    "compile_mode",
+    type=click.Choice(runtime.COMPILE_MODES),
+    default=None,
+    help="torch.compile the DiT: auto (once a training has run long enough to pay for it), on, off "
+    "(also COGROBOT_COMPILE).",
+)
+def main(threads, compile_mode):
     """cogrobot: flow-guided video prediction as a bimanual robot policy."""
+    if compile_mode:
+        os.environ[runtime.COMPILE_ENV] = compile_mode
+    runtime.configure_threads(threads)

@@ -10,15 +10,30 @@
 
 Shapes: x (B, Cin, F, H, W), t (B,), text (B, L, Dt), text_mask (B, L) bool, tokens (B, N, D) or None
 -> (B, Cout, F, H, W). D = ``hidden_size``.
+
+Speed (docs/models.md, benchmarks/bench_generator.py): what depends only on the text and the
+conditioner tokens is computed once (:meth:`VideoDiT.prepare`) and shared by every timestep of a sample
+(with each block's context keys/values); the patch embedding, the blocks and the output layer
+(:meth:`VideoDiT._core`) run eagerly or through ``torch.compile`` (Inductor), one graph for every
+VideoDiT of a shape, parameters as inputs (state-dict names, EMA and checkpoints are untouched).
+:func:`cogrobot.runtime.compile_mode` decides: ``off``; ``on`` (training and sampling); ``auto``
+(the default) compiles a training once it has spent :data:`COMPILE_AFTER_S` seconds in eager steps,
+so a short run never pays the compile and a long one earns it back. A compile that fails warns once
+and the process stays eager.
 """
 
 from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cogrobot.nn import patchify, sincos, sincos_3d, unpatchify
+from cogrobot import runtime
+from cogrobot.nn import gelu_tanh, patchify, sincos, sincos_3d, unpatchify
 
 #: name -> (hidden_size, depth, heads, autoencoder channels)
 PRESETS: dict[str, tuple[int, int, int, int]] = {
@@ -27,6 +42,16 @@ PRESETS: dict[str, tuple[int, int, int, int]] = {
     "medium": (384, 8, 6, 32),
     "base": (512, 12, 8, 64),  # a GPU
 }
+
+
+#: ``auto`` compile: seconds of eager training steps (per model, in this process) after which the
+#: training compiles. Ski rental: compiling costs C (about 30-80 s on a 2-core Xeon) and saves a
+#: fraction s of each later step (0.15-0.2 at one thread), so waiting C / s keeps the total within
+#: twice the best choice made knowing the run's length in advance.
+COMPILE_AFTER_S = 300.0
+#: A gap longer than this between two training steps (validation, a pause) is not counted as training.
+_STEP_GAP_S = 60.0
+_COMPILED: dict = {"fn": None, "failed": None}
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -66,16 +91,31 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    def context_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Context tokens (B, L, D) -> this block's keys and values of them, (B, h, L, dh) each."""
+        b, _, d = ctx.shape
+        kc, vc = self.kv_ctx(self.norm_ctx(ctx)).view(b, -1, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        return kc, vc
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        c: torch.Tensor,
+        ctx: torch.Tensor,
+        mask: torch.Tensor | None,
+        kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """x (B, N, D), c (B, D), ctx (B, L, D), mask (B, 1, 1, N + L) or None; ``kv``: :meth:`context_kv` of ctx."""
         b, n, d = x.shape
         h, dh = self.heads, d // self.heads
         shift1, scale1, gate1, shift2, scale2, gate2 = self.ada(c)[:, None].chunk(6, dim=-1)  # (B, 1, D) each
         q, k, v = self.qkv(modulate(self.norm1(x), shift1, scale1)).view(b, n, 3, h, dh).permute(2, 0, 3, 1, 4)
-        kc, vc = self.kv_ctx(self.norm_ctx(ctx)).view(b, -1, 2, h, dh).permute(2, 0, 3, 1, 4)  # (B, h, L, dh)
+        kc, vc = self.context_kv(ctx) if kv is None else kv  # (B, h, L, dh)
         k, v = torch.cat([k, kc], dim=2), torch.cat([v, vc], dim=2)  # (B, h, N + L, dh)
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, h, N, dh)
         x = x + gate1 * self.proj(a.transpose(1, 2).reshape(b, n, d))
-        return x + gate2 * self.mlp(modulate(self.norm2(x), shift2, scale2))
+        hidden = gelu_tanh(self.mlp[0](modulate(self.norm2(x), shift2, scale2)))  # = self.mlp's GELU
+        return x + gate2 * self.mlp[2](hidden)
 
 
 class FinalLayer(nn.Module):
@@ -93,6 +133,17 @@ class FinalLayer(nn.Module):
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         shift, scale = self.ada(c)[:, None].chunk(2, dim=-1)
         return self.linear(modulate(self.norm(x), shift, scale))
+
+
+@dataclass
+class DiTContext:
+    """What every denoiser step of one sample shares (:meth:`VideoDiT.prepare`): it depends on the text only."""
+
+    c_text: torch.Tensor  # (B, D) pooled text through text_pool, added to the timestep embedding
+    ctx: torch.Tensor  # (B, L', D) projected text, then conditioner tokens
+    mask: torch.Tensor | None  # (B, 1, 1, N + L') keys attended to (video tokens and real context); None = all
+    kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None  # per block: context_kv(ctx), when cached
+    compiled: bool = False  # run the compiled core
 
 
 class VideoDiT(nn.Module):
@@ -124,6 +175,8 @@ class VideoDiT(nn.Module):
         self.text_pool = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, hidden_size))
         self.blocks = nn.ModuleList(DiTBlock(hidden_size, heads, mlp_ratio) for _ in range(depth))
         self.final = FinalLayer(hidden_size, p, out_channels)
+        self._last_train_call: float | None = None  # auto compile: when the last training step began
+        self._eager_train_s = 0.0  # and the eager training seconds so far
 
     def forward(
         self,
@@ -133,26 +186,76 @@ class VideoDiT(nn.Module):
         text_mask: torch.Tensor,
         tokens: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        _, _, f, h, w = x.shape
-        if (f, h, w) != tuple(self.latent_size):
-            raise ValueError(f"latent grid {(f, h, w)} differs from the configured {tuple(self.latent_size)}")
-        x = self.x_embed(patchify(x, self.patch)) + self.pos.to(x.dtype)  # (B, N, D), N = F*H/p*W/p
+        return self.run(x, t, self.prepare(text, text_mask, tokens))
+
+    def prepare(
+        self, text: torch.Tensor, text_mask: torch.Tensor, tokens: torch.Tensor | None = None, *, cache_kv: bool = False
+    ) -> DiTContext:
+        """The timestep-independent part: text (B, L, Dt), mask (B, L), tokens (B, N_c, D) -> :class:`DiTContext`.
+
+        ``cache_kv`` also computes every block's context keys/values (for a sampling loop, under no_grad).
+        """
+        compiled = self._use_compiled()
         txt = self.text_proj(text)  # (B, L, D)
         m = text_mask.to(txt.dtype)[..., None]
         pooled = (txt * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, D)
-        c = self.t_embed(t) + self.text_pool(pooled)  # (B, D)
         ctx, ctx_mask = txt, text_mask.bool()
         if tokens is not None:
             ctx = torch.cat([txt, tokens.to(txt.dtype)], dim=1)  # (B, L + N_c, D)
             ctx_mask = torch.cat([ctx_mask, ctx_mask.new_ones(tokens.shape[:2])], dim=1)
-        used = ctx_mask.any(0)  # drop context slots that are padding in every row: same result, less work
-        if not bool(used.all()):
-            ctx, ctx_mask = ctx[:, used], ctx_mask[:, used]
+        if not compiled:  # drop context slots that are padding in every row: same result, less work
+            used = ctx_mask.any(0)  # (the compiled core keeps one shape: padding is masked instead)
+            if not bool(used.all()):
+                ctx, ctx_mask = ctx[:, used], ctx_mask[:, used]
         mask = None
-        if not bool(ctx_mask.all()):  # attend to all video tokens and the real context tokens
-            keep = torch.cat([ctx_mask.new_ones(x.shape[:2]), ctx_mask], dim=1)  # (B, N + L')
+        if compiled or not bool(ctx_mask.all()):  # attend to all video tokens and the real context tokens
+            keep = torch.cat([ctx_mask.new_ones(ctx_mask.shape[0], self.pos.shape[1]), ctx_mask], dim=1)
             mask = keep[:, None, None, :]  # (B, 1, 1, N + L') broadcast over heads and queries
-        for block in self.blocks:
-            x = block(x, c, ctx, mask)  # (B, N, D)
+        kv = [block.context_kv(ctx) for block in self.blocks] if cache_kv else None
+        return DiTContext(self.text_pool(pooled), ctx, mask, kv, compiled)
+
+    def run(self, x: torch.Tensor, t: torch.Tensor, context: DiTContext) -> torch.Tensor:
+        """One denoiser evaluation: x (B, Cin, F, H, W), t (B,) with a prepared context -> (B, Cout, F, H, W)."""
+        if tuple(x.shape[2:]) != tuple(self.latent_size):
+            raise ValueError(f"latent grid {tuple(x.shape[2:])} differs from the configured {tuple(self.latent_size)}")
+        c = self.t_embed(t) + context.c_text  # (B, D)
+        if context.compiled and _COMPILED["failed"] is None:
+            try:
+                return _compiled_core()(self, x, c, context.ctx, context.mask, context.kv)
+            except Exception as exc:  # any compiler failure: warn once, stay eager
+                first = (str(exc).strip().splitlines() or [""])[0][:300]
+                _COMPILED["failed"] = f"{type(exc).__name__}: {first}"
+                warnings.warn(f"torch.compile of the DiT failed, running eagerly: {_COMPILED['failed']}", stacklevel=2)
+        return self._core(x, c, context.ctx, context.mask, context.kv)
+
+    def _core(self, x, c, ctx, mask, kv):
+        """Patch embedding, blocks and output layer: the part torch.compile takes (static shapes)."""
+        _, _, f, h, w = x.shape
+        x = self.x_embed(patchify(x, self.patch)) + self.pos.to(x.dtype)  # (B, N, D), N = F*H/p*W/p
+        for i, block in enumerate(self.blocks):
+            x = block(x, c, ctx, mask, None if kv is None else kv[i])  # (B, N, D)
         x = self.final(x, c)  # (B, N, p*p*Cout)
         return unpatchify(x, self.out_channels, f, h, w, self.patch)  # (B, Cout, F, H, W)
+
+    def _use_compiled(self) -> bool:
+        """Whether this call runs the compiled core (see the module docstring for the policy)."""
+        if _COMPILED["failed"] is not None:
+            return False
+        mode = runtime.compile_mode()
+        if mode != "auto":
+            return mode == "on"
+        if not (self.training and torch.is_grad_enabled()):
+            return False
+        now = time.perf_counter()
+        if self._last_train_call is not None and now - self._last_train_call < _STEP_GAP_S:
+            self._eager_train_s += now - self._last_train_call
+        self._last_train_call = now
+        return self._eager_train_s >= COMPILE_AFTER_S
+
+
+def _compiled_core():
+    """``VideoDiT._core`` through torch.compile, made once per process (shapes and modes get their own graphs)."""
+    if _COMPILED["fn"] is None:
+        # kernels follow torch.set_num_threads at run time (runtime.rebalance), not the count at compile time
+        _COMPILED["fn"] = torch.compile(VideoDiT._core, dynamic=False, options={"cpp.dynamic_threads": True})
+    return _COMPILED["fn"]

@@ -152,6 +152,13 @@ class DitSmall(LatentDiffusionGenerator):
     def denoise(self, x, t, text, text_mask, tokens):
         return self.dit(x, t, text, text_mask, tokens)
 
+    def denoise_context(self, text, text_mask, tokens):
+        """The DiT's text-only part and every block's context keys/values, once per sample."""
+        return self.dit.prepare(text, text_mask, tokens, cache_kv=True)
+
+    def denoise_step(self, x, t, context):
+        return self.dit.run(x, t, context)
+
     # ------------------------------------------------------------------ one autoencoder per dataset
     def save_autoencoder(self, path: str | Path) -> Path:
         """Write the autoencoder's weights (with its latent scale) to one safetensors file, atomically."""

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from pydantic import Field, model_validator
 from torch import nn
 
+from cogrobot import runtime
 from cogrobot.core import ComponentConfig, LatentVideoGenerator, VideoBatch
 
 
@@ -93,6 +94,14 @@ class LatentDiffusionGenerator(LatentVideoGenerator):
         self, x: torch.Tensor, t: torch.Tensor, text: torch.Tensor, text_mask: torch.Tensor, tokens: torch.Tensor | None
     ) -> torch.Tensor:
         """(B, C + added + 1 + C, F', h, w) input, (B,) timesteps, context -> (B, C, F', h, w) prediction."""
+
+    def denoise_context(self, text: torch.Tensor, text_mask: torch.Tensor, tokens: torch.Tensor | None):
+        """What every step of one sample shares, computed once before the loop (default: the inputs as they are)."""
+        return text, text_mask, tokens
+
+    def denoise_step(self, x: torch.Tensor, t: torch.Tensor, context) -> torch.Tensor:
+        """:meth:`denoise` with a :meth:`denoise_context`; the same prediction."""
+        return self.denoise(x, t, *context)
 
     @property
     @abstractmethod
@@ -190,6 +199,7 @@ class LatentDiffusionGenerator(LatentVideoGenerator):
     # ------------------------------------------------------------------ training and sampling
     def loss(self, batch: VideoBatch) -> torch.Tensor:
         """Scalar MSE between the denoiser output and the noise (or v) on a random timestep per clip."""
+        runtime.rebalance()  # an "auto" thread count follows the machine's load (rate-limited, cheap)
         if batch.latents is not None:  # encoded ahead of time by the same frozen autoencoder
             latent, inpaint = batch.latents["video"], batch.latents["first_frame"]
             flow_latent = batch.latents.get("condition") if self.uses_flow else None
@@ -222,11 +232,12 @@ class LatentDiffusionGenerator(LatentVideoGenerator):
         b = first_frame.shape[0]
         inpaint = self.first_frame_condition(first_frame)
         flow_latent = self._flow_latent(condition)
-        tokens = self._tokens(flow_latent)
+        context = self.denoise_context(text, text_mask, self._tokens(flow_latent))
         ddim = self.sample_scheduler(steps or self.config.sample_steps)
         x = torch.randn((b, *self.latent_shape), generator=generator, device="cpu").to(first_frame.device)
         for t in ddim.timesteps:
+            runtime.rebalance()
             tt = torch.full((b,), int(t), device=x.device, dtype=torch.long)
-            pred = self.denoise(self._model_input(x, flow_latent, inpaint), tt, text, text_mask, tokens)
+            pred = self.denoise_step(self._model_input(x, flow_latent, inpaint), tt, context)
             x = ddim.step(pred.float(), int(t), x.float()).prev_sample.to(x.dtype)
         return self.decode(x).clamp(-1, 1)
