@@ -290,7 +290,6 @@ def main() -> None:
     sizes = [32] if args.quick else [int(s) for s in args.sizes.split(",")]
     demos, stride = (1, 64) if args.quick else (args.demos, args.stride)
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="flow_accuracy_"))
-    ests = estimators(args)
     result = {"command": "benchmarks/flow_accuracy.py", "args": vars(args), "tasks": {}, "resize_checks": {}}
     c_all = time.process_time()
     for task in args.tasks.split(","):
@@ -301,6 +300,9 @@ def main() -> None:
             out = work / f"{task}-{size}"
             shutil.rmtree(out, ignore_errors=True)
             rec = record(sim_name, task, size, demos, out)
+            # fresh estimators per size: an OpenCV DIS object (ultrafast, fast) first used on 64 px frames
+            # gives other flow (up to 6 px apart) and is 10x slower on 128 px frames than a fresh one
+            ests = estimators(args)
             exact_by_size[size] = {}
             ev = evaluate(rec["paths"], camera, size, ests, stride, exact_by_size[size])
             result["tasks"][task][size] = {"recording": rec, "evaluation": ev}
