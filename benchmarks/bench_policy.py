@@ -10,10 +10,12 @@ a shared machine. For ``goal-diffusion`` and ``diffusion-policy`` at the default
 To 2, chunk 16, 10 DDIM steps):
 
 - encode:   the ResNet-18 encoders' pass over one prediction's frames (To history + goal), batch 1
-- chunk:    ``predict`` of one action chunk, batch 1; per step: chunk / n_action_steps
+- chunk:    ``predict`` of one action chunk, batch 1, after 3 warm-up chunks (a policy traces its denoiser
+            at its third); per step: chunk / n_action_steps; ``first chunks`` are those 3, one at a time
 - control:  ``RecedingHorizon.act`` steps/s over a stream of 96x96 observations (resize, queue, replanning)
 - train:    samples/s of loss + backward + AdamW (built as the Trainer builds it) on random tensors;
-            ``model`` is loss + backward alone; ``data`` the same step fed by PolicyDataset + collate
+            ``model`` is loss + backward alone; ``fused AdamW`` the step with ``AdamW(fused=True)``, which the
+            Trainer does not use (yet); ``data`` the Trainer's step fed by PolicyDataset + collate
 - numerics: max |new - base| of one chunk predicted from the same weights, inputs and noise
 
     nice .venv/bin/python benchmarks/bench_policy.py                 # the reported figures (5 rounds, 1 thread)
@@ -45,9 +47,10 @@ FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "am
 
 
 # ---------------------------------------------------------------------------------------- one tree
-def timed(fn, repeats: int, sync) -> tuple[float, float]:
-    """Median (wall, process CPU) seconds of ``fn()`` over ``repeats`` calls after one warm-up."""
-    fn()
+def timed(fn, repeats: int, sync, warmup: int = 1) -> tuple[float, float]:
+    """Median (wall, process CPU) seconds of ``fn()`` over ``repeats`` calls after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
     sync()
     wall, cpu = [], []
     for _ in range(repeats):
@@ -80,7 +83,12 @@ def bench_one(name: str, params: dict, args, device) -> dict:
     policy.eval()
     with torch.no_grad():
         encode = timed(lambda: policy.condition(images, state, goal), args.repeats, sync)
-    chunk = timed(lambda: policy.predict(images, state, goal), args.repeats, sync)
+    first = []  # the first chunks of a policy: eager, eager, then the one that traces the denoiser
+    for _ in range(3):
+        t0 = time.perf_counter()
+        policy.predict(images, state, goal)
+        first.append(time.perf_counter() - t0)
+    chunk = timed(lambda: policy.predict(images, state, goal), args.repeats, sync, warmup=0)
     probe = policy.predict(images, state, goal, generator=torch.Generator().manual_seed(1))[0]
     steps_per_chunk = policy.config.n_action_steps
 
@@ -121,6 +129,10 @@ def bench_one(name: str, params: dict, args, device) -> dict:
     model = timed(lambda: model_step(rand), args.train_repeats, sync)
     opt.zero_grad(set_to_none=True)
     bare = timed(lambda: step(rand), args.train_repeats, sync)
+    trainer_opt = opt
+    opt = torch.optim.AdamW(param_groups(policy, 0.0), lr=1e-4, fused=True)  # what a fused Trainer would give
+    fused = timed(lambda: step(rand), args.train_repeats, sync)
+    opt = trainer_opt
     eps = [synthetic_episode(args.episode_steps, size=96, seed=i, dim=14) for i in range(4)]
     data = dataset_for(policy, eps)
     order = np.random.default_rng(0).permutation(len(data))
@@ -142,11 +154,13 @@ def bench_one(name: str, params: dict, args, device) -> dict:
         "encode_cpu_ms": encode[1] * 1e3,
         "chunk_ms": chunk[0] * 1e3,
         "chunk_cpu_ms": chunk[1] * 1e3,
+        "first_chunks_ms": [t * 1e3 for t in first],
         "per_step_ms": chunk[0] * 1e3 / steps_per_chunk,
         "control_steps_per_s": control_rate,
         "train_samples_s": b / bare[0],
         "train_cpu_samples_s": b / bare[1],
         "model_step_samples_s": b / model[0],
+        "train_fused_adamw_samples_s": b / fused[0],
         "train_data_samples_s": b / piped[0],
         "probe": probe.cpu().tolist(),
     }
@@ -221,6 +235,7 @@ METRICS = (  # (key, label, higher is better)
     ("train_samples_s", "train samples/s", True),
     ("train_cpu_samples_s", "train cpu samples/s", True),
     ("model_step_samples_s", "model step samples/s", True),
+    ("train_fused_adamw_samples_s", "train samples/s, fused AdamW", True),
     ("train_data_samples_s", "train+data samples/s", True),
 )
 
@@ -254,6 +269,14 @@ def report(rounds: list[dict], has_base: bool) -> dict:
                 for a, b in zip(ra, rb)
             )
             print(f"numerics: max |new - base| over one chunk (actions in [-1, 1]): {diff:.2e}")
+            fused = [r["new"][name]["train_fused_adamw_samples_s"] / r["base"][name]["train_samples_s"] for r in rounds]
+            print(
+                f"train samples/s, new with fused AdamW / base as the Trainer runs it: x{statistics.median(fused):.2f}"
+            )
+            summary[name]["fused_new_over_base"] = statistics.median(fused)
+            for tag in ("base", "new"):
+                first = [statistics.median(r[tag][name]["first_chunks_ms"][i] for r in rounds) for i in range(3)]
+                print(f"first 3 chunks of a fresh {tag} policy, ms: " + ", ".join(f"{t:.0f}" for t in first))
             summary[name]["max_abs_chunk_diff"] = diff
     return summary
 

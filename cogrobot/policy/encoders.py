@@ -81,10 +81,31 @@ class BatchGemmConv2d(nn.Conv2d):
             return super().forward(x)
         cols = F.unfold(x, (kh, kw), padding=(ph, pw), stride=(sh, sw))  # (N, C*kh*kw, H'*W')
         cols = cols.transpose(0, 1).reshape(cols.shape[1], n * ho * wo)
-        out = self.weight.reshape(self.out_channels, -1) @ cols  # (C_out, N*H'*W')
+        out = _FilterProduct.apply(self.weight.reshape(self.out_channels, -1), cols)  # (C_out, N*H'*W')
         if self.bias is not None:
             out = out + self.bias[:, None]
         return out.view(self.out_channels, n, ho, wo).transpose(0, 1)
+
+
+class _FilterProduct(torch.autograd.Function):
+    """``w @ cols`` whose backward computes the columns' gradient as ``(g.T @ w).T``.
+
+    Autograd's own ``w.T @ g`` reads the (C_out, C*k*k) filter bank transposed, which MKL does at
+    about half the speed for these shapes (a 512-channel stage-4 convolution's backward: 19 -> 13 ms at
+    batch 16, one thread). The result is the same product.
+    """
+
+    @staticmethod
+    def forward(ctx, w: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(w, cols)
+        return w @ cols
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        w, cols = ctx.saved_tensors
+        grad_w = grad @ cols.t() if ctx.needs_input_grad[0] else None
+        grad_cols = (grad.t() @ w).t() if ctx.needs_input_grad[1] else None
+        return grad_w, grad_cols
 
 
 def _batch_gemm_convs(module: nn.Module) -> None:
