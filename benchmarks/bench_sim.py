@@ -66,6 +66,28 @@ def machine() -> dict:
     return {"cpu": model, "cores": cores, "load_avg": [round(x, 2) for x in os.getloadavg()], "nice": os.nice(0)}
 
 
+def _spin(seconds: float, out) -> None:
+    t, c = time.perf_counter(), time.process_time()
+    while time.perf_counter() - t < seconds:
+        pass
+    out.put((time.process_time() - c) / seconds)
+
+
+def cores_available(n: int, seconds: float = 1.5) -> float:
+    """How many cores' worth of CPU ``n`` busy processes get together (n on an idle machine with n cores)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    procs = [ctx.Process(target=_spin, args=(seconds, out)) for _ in range(n)]
+    for p in procs:
+        p.start()
+    shares = [out.get() for _ in procs]
+    for p in procs:
+        p.join()
+    return sum(shares)
+
+
 def med(values) -> float:
     return statistics.median(values)
 
@@ -373,6 +395,10 @@ def main() -> None:
         import diffusers  # noqa: F401
     info = machine()
     print(f"cpu: {info['cpu']}, {info['cores']} cores; load average {info['load_avg']}, nice {info['nice']}")
+    if "closed-loop" in args.only:  # what the workers can get: on a shared machine, maybe less than their number
+        info["cores_for"] = {n: round(cores_available(n), 2) for n in sorted({1, *args.workers})}
+        print("cores' worth of CPU that n busy processes get together: "
+              + ", ".join(f"n={n}: {c}" for n, c in info["cores_for"].items()))  # fmt: skip
     result = {"machine": info, "size": args.size, "rounds": args.rounds, "quick": args.quick}
     if "steps" in args.only:
         result["steps"] = bench_steps(args)

@@ -54,7 +54,7 @@ class Rollout:
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     frames: list[np.ndarray] = field(default_factory=list)
     plans: list[np.ndarray] = field(default_factory=list)
-    actions_sha1: str = ""  # of the bytes of every action sent to the simulator: equal iff the rollouts are
+    actions_sha1: str = ""  # of the bytes of every action sent to the simulator: equal for equal rollouts
 
 
 @dataclass(frozen=True)
