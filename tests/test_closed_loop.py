@@ -229,7 +229,7 @@ def test_workers_that_keep_crashing_fail_the_remaining_episodes(tmp_path):
     spec = EvalSpec("push-line", {"crash_on": [0, 1, 2]}, str(tmp_path / "policy"))
     reasons = dict((i, r.reason) for i, r in run_episodes(spec, cfg, 1, registry))  # one worker, one replacement
     assert reasons[0] == reasons[1] == "WorkerCrashed: the worker process died (exit code 3) during this episode"
-    assert reasons[2] == "WorkerCrashed: no worker left (1 replacements for crashed workers used up)"
+    assert reasons[2] == "WorkerCrashed: no worker left (1 replacements used up, the last: exit code 3)"
 
 
 def test_a_worker_that_cannot_start_stops_the_evaluation_and_early_stops_end_the_workers(tmp_path):

@@ -122,17 +122,18 @@ def _send(conn, message) -> None:
         conn.send(("error", None, (RuntimeError(f"{type(exc).__name__}: {exc}"), tb)))
 
 
-def _crashed(task: tuple, cfg: ClosedLoopConfig, exitcode: int | None, why: str = "") -> Rollout:
-    _, seed, run, _ = task
+def _how(exitcode: int | None) -> str:
     if exitcode is not None and exitcode < 0:
         try:
-            how = f"killed by {signal.Signals(-exitcode).name}"
+            return f"killed by {signal.Signals(-exitcode).name}"
         except ValueError:
-            how = f"killed by signal {-exitcode}"
-    else:
-        how = f"exit code {exitcode}"
-    reason = f"WorkerCrashed: {why or f'the worker process died ({how}) during this episode'}"
-    return Rollout(seed, run, cfg.first_env_seed + 1000 * seed + run, reason=reason)
+            return f"killed by signal {-exitcode}"
+    return f"exit code {exitcode}"
+
+
+def _crashed(task: tuple, cfg: ClosedLoopConfig, why: str) -> Rollout:
+    _, seed, run, _ = task
+    return Rollout(seed, run, cfg.first_env_seed + 1000 * seed + run, reason=f"WorkerCrashed: {why}")
 
 
 def run_episodes(
@@ -181,15 +182,16 @@ def run_episodes(
                     del pool[conn]
                     conn.close()
                     if task is not None:
-                        yield task[0], _crashed(task, cfg, proc.exitcode)
+                        why = f"the worker process died ({_how(proc.exitcode)}) during this episode"
+                        yield task[0], _crashed(task, cfg, why)
                     if proc.exitcode != 0 and todo and replacements > 0:
                         replacements -= 1
                         start()
                     if not pool:
-                        why = f"no worker left ({workers} replacements for crashed workers used up)"
+                        why = f"no worker left ({workers} replacements used up, the last: {_how(proc.exitcode)})"
                         while todo:
                             left = todo.popleft()
-                            yield left[0], _crashed(left, cfg, None, why)
+                            yield left[0], _crashed(left, cfg, why)
                     continue
                 if kind == "error":
                     exc, tb = payload
