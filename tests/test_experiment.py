@@ -89,3 +89,15 @@ def test_grid_and_aggregation_by_hand():
     (entry,) = aggregate(rows)
     assert entry["psnr"] == {"mean": 21.0, "std": 2**0.5, "n": 2} and entry["lpips"] is None
     assert "21.000 ± 1.414" in markdown([entry], 2)
+
+
+def test_an_exact_flow_run_records_geometry_with_its_demonstrations():
+    from cogrobot.assembler import Assembler
+    from cogrobot.config import load_config
+    from cogrobot.experiment.stages import _episodes_fingerprint, _needs_geometry
+    from cogrobot.registry import get_registry
+
+    exact = Assembler(load_config(None, {"flow": "exact"}), get_registry())
+    dis = Assembler(load_config(None, {"flow": "dis"}), get_registry())
+    assert _needs_geometry(exact) and not _needs_geometry(dis)
+    assert _episodes_fingerprint(exact) != _episodes_fingerprint(dis)  # the demos are made again, with geometry

@@ -37,6 +37,16 @@ def _folder_fingerprint(assembler: Assembler) -> str:
     return "|".join(f"{p.relative_to(root.parent)}:{p.stat().st_size}:{p.stat().st_mtime_ns}" for p in files)
 
 
+def _needs_geometry(assembler: Assembler) -> bool:
+    """Whether the run's flow source reads recorded scene geometry (``exact``): its demos must record it."""
+    return assembler.cls("flow").from_geometry if assembler.config.flow is not None else False
+
+
+def _episodes_fingerprint(assembler: Assembler) -> str:
+    """The episodes' inputs beyond their config: the files of a folder source, and whether demos record geometry."""
+    return f"{_folder_fingerprint(assembler)}|geometry={_needs_geometry(assembler)}"
+
+
 def _link(target: Path, link: Path) -> None:
     """Make ``link`` point at ``target`` (a symlink, replaced atomically if it exists)."""
     link.parent.mkdir(parents=True, exist_ok=True)
@@ -106,7 +116,8 @@ def stage_episodes(ctx: RunContext, out: Path) -> dict:
 
         if ctx.config.simulator is None:
             raise ConfigError("episodes.source is 'simulate' but the config has no simulator; set --simulator NAME")
-        summary = generate_demos(ctx.assembler.simulator(), ep.count, out, first_seed=ep.first_seed)
+        geometry = _needs_geometry(ctx.assembler)  # an exact-flow run records the scene geometry too
+        summary = generate_demos(ctx.assembler.simulator(), ep.count, out, first_seed=ep.first_seed, geometry=geometry)
         if summary["successes"] < 2:
             raise DataError(f"{out}: the expert succeeded {summary['successes']} times in {summary['attempts']} tries")
         return {"episodes_dir": str(out), **summary}
@@ -219,7 +230,7 @@ def default_stages() -> list[Stage]:
             after=(),
         ),
         shared(
-            "episodes", stage_episodes, ("episodes", "simulator"), (), _has_episodes, fingerprint=_folder_fingerprint
+            "episodes", stage_episodes, ("episodes", "simulator"), (), _has_episodes, fingerprint=_episodes_fingerprint
         ),
         shared("prepare", stage_prepare, ("data", "flow"), ("episodes",), _has_episodes),
         shared(
