@@ -43,3 +43,15 @@ def test_bad_preset_and_shapes():
     est = get_registry().build("flow", "farneback", {})
     with pytest.raises(ValueError, match="uint8"):
         est.estimate(np.zeros((1, 8, 8, 3), np.float32), np.zeros((1, 8, 8, 3), np.float32))
+
+
+def test_dis_gives_the_same_flow_at_a_size_whatever_size_it_saw_first():
+    from cogrobot.data.synthetic import moving_square_frames
+    from cogrobot.plugins.flow_opencv import DISFlow
+
+    small, large = moving_square_frames(2, 64), moving_square_frames(2, 128, velocity=(2.0, 1.0))
+    for preset in ("ultrafast", "fast", "medium"):
+        fresh = DISFlow({"preset": preset}).estimate(large[:1], large[1:])
+        used = DISFlow({"preset": preset})
+        used.estimate(small[:1], small[1:])  # first at 64 px
+        np.testing.assert_array_equal(used.estimate(large[:1], large[1:]), fresh)

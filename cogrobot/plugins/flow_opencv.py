@@ -45,30 +45,40 @@ class DISFlow(FlowEstimator):
         import cv2
 
         cv2.setNumThreads(self.config.threads)
-        presets = {
+        self._preset = {
             "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
             "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
             "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
-        }
-        self._dis = cv2.DISOpticalFlow_create(presets[self.config.preset])
+        }[self.config.preset]
+        self._by_size: dict = {}
+
+    def _dis(self, shape: tuple[int, int]):
+        """One OpenCV DIS object per image size: an object first used at one size keeps state from it and
+        gives other (and up to 10x slower) flow at another size."""
+        if shape not in self._by_size:
+            import cv2
+
+            self._by_size[shape] = cv2.DISOpticalFlow_create(self._preset)
+        return self._by_size[shape]
 
     def estimate(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         _check(src, dst)
         out = np.empty((*src.shape[:3], 2), dtype=np.float32)
+        dis = self._dis(src.shape[1:3])
         for i, (a, b) in enumerate(zip(_gray(src), _gray(dst))):
-            out[i] = self._dis.calc(a, b, None)
+            out[i] = dis.calc(a, b, None)
         return out
 
     def clips_from_first(self, frames: np.ndarray, clips):
         """The flows of :meth:`from_first` for clips of one episode, each frame converted to grey once."""
         _check(frames, frames)
-        gray = _gray(frames)
+        gray, dis = _gray(frames), self._dis(frames.shape[1:3])
         for idx in clips:
             idx = [int(i) for i in idx]
             out = np.empty((len(idx) - 1, *frames.shape[1:3], 2), dtype=np.float32)
             src = gray[idx[0]]
             for k, j in enumerate(idx[1:]):
-                out[k] = self._dis.calc(src, gray[j], None)
+                out[k] = dis.calc(src, gray[j], None)
             yield out
 
 
