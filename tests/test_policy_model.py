@@ -147,6 +147,7 @@ def test_nan_actions_raise_a_clear_error(monkeypatch):
     bad_state[0, 0, 0] = float("nan")
     with pytest.raises(NonFiniteActionError, match="inputs already contain NaN"):
         policy.predict(images, bad_state, goal)
+    policy.trace_denoiser_after = None  # the patched eager step, never a trace of the real one
     monkeypatch.setattr(policy.denoiser, "denoise", lambda x, mods: torch.full_like(x, float("inf")))
     policy.config.clip_sample = False  # else clipping would hide the infinity
     policy.sample_scheduler.config["clip_sample"] = False
