@@ -35,6 +35,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -375,6 +376,7 @@ class Worktree:
     def __exit__(self, *exc) -> None:
         subprocess.run(["git", "worktree", "remove", "--force", str(self.path)], cwd=ROOT, capture_output=True)
         subprocess.run(["git", "worktree", "prune"], cwd=ROOT, capture_output=True)
+        shutil.rmtree(self.path.parent, ignore_errors=True)
 
 
 class Hog:
@@ -474,6 +476,7 @@ def main() -> None:
             res["rounds"].append(row)
         if args.busy:
             res["busy"] = []
+            args.reps = min(args.reps, 3)  # torch's default policy is 3-10x slower here
             with Hog():
                 for k in range(args.rounds):
                     print(

@@ -19,7 +19,8 @@ thread with a CPU hog on one of 2 cores). The policy here:
 - **Compile** (:func:`compile_mode`): ``auto`` / ``on`` / ``off`` from ``cogrobot --compile`` or
   ``COGROBOT_COMPILE``; the models decide what ``auto`` means for them (see cogrobot.models.dit).
 - **bf16**: :func:`native_bf16` is true only when the CPU flags list AVX512-BF16 or AMX-BF16; a
-  CPU without them emulates bf16 matmuls and gets slower, so nothing here assumes it.
+  CPU without them emulates bf16 matmuls and gets slower, so nothing assumes it. :func:`bf16_autocast`
+  (``COGROBOT_PRECISION`` auto / fp32 / bf16) says whether the DiT runs under CPU bf16 autocast.
 
 :func:`describe` is what ``environment.json`` records. This module imports only the standard
 library at import time (it must run before torch loads) and nothing of cogrobot above ``core``.
@@ -46,6 +47,8 @@ THREADS_ENV = "COGROBOT_THREADS"
 OPENMP_VARS = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
 COMPILE_ENV = "COGROBOT_COMPILE"
 COMPILE_MODES = ("auto", "on", "off")
+PRECISION_ENV = "COGROBOT_PRECISION"
+PRECISIONS = ("auto", "fp32", "bf16")
 
 #: CPU flags worth recording (the subset of /proc/cpuinfo that decides torch's fast paths).
 FLAGS = ("avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
@@ -274,6 +277,16 @@ def compile_mode(mode: str | None = None) -> str:
     return value
 
 
+def bf16_autocast() -> bool:
+    """Whether the DiT runs under CPU bf16 autocast: ``COGROBOT_PRECISION`` auto (the default) means only
+    where the CPU has native bf16 (:func:`native_bf16`); ``fp32`` never; ``bf16`` always (emulated and
+    slow without native support: for checks of its numerics)."""
+    value = os.environ.get(PRECISION_ENV, "auto").strip().lower()
+    if value not in PRECISIONS:
+        raise ValueError(f"{PRECISION_ENV}={value!r}: expected one of {', '.join(PRECISIONS)}")
+    return value == "bf16" or (value == "auto" and native_bf16())
+
+
 def settings() -> dict[str, Any]:
     """The thread policy in force: threads, where the count came from, the load seen, OpenMP variables."""
     threads = _state["threads"]
@@ -289,6 +302,8 @@ def settings() -> dict[str, Any]:
         "threads_source": _state["source"] or "torch default",
         "others_busy_cores": None if _state["others_busy"] is None else round(_state["others_busy"], 2),
         "compile": os.environ.get(COMPILE_ENV, "auto"),
+        "precision": os.environ.get(PRECISION_ENV, "auto"),
+        "cpu_bf16_autocast": bf16_autocast() if os.environ.get(PRECISION_ENV, "auto") in PRECISIONS else None,
         "openmp": {k: os.environ[k] for k in OPENMP_VARS if k in os.environ},
     }
 

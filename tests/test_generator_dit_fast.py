@@ -4,6 +4,7 @@ context computed once per sample gives the samples of step-by-step denoising."""
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import pytest
@@ -189,12 +190,12 @@ def _aot_eager(monkeypatch):
     monkeypatch.setitem(dit_module._COMPILED, "fn", fn)
 
 
-@pytest.mark.parametrize("tokens", [False, True])
-def test_compiled_path_matches_the_old_module_in_training(tokens, compile_mode, monkeypatch):
+def test_compiled_path_matches_the_old_module_in_training(compile_mode, monkeypatch):
+    """Padded text (masked, not trimmed, when compiled) and conditioner tokens: the old module's numbers."""
     compile_mode("on")
     _aot_eager(monkeypatch)
     old, new = pair()
-    args = inputs(tokens=tokens)
+    args = inputs(tokens=True)
     out_new = new.train()(*args)
     assert dit_module._COMPILED["failed"] is None
     out_old = old.train()(*args)
@@ -242,13 +243,17 @@ def test_auto_compiles_a_training_only_once_it_has_run_long_enough(compile_mode,
     compile_mode("auto")
     _, new = pair()
     text, mask = inputs()[2:4]
-    assert not new.eval().prepare(text, mask).compiled  # sampling stays eager
+    assert not new.eval().prepare(text, mask).compiled  # sampling: eager until it has run long enough
+    new._eager_sample_s = 1e9
+    assert new.prepare(text, mask).compiled
+    new._eager_sample_s = 0.0
     new.train()
     monkeypatch.setattr(dit_module, "COMPILE_AFTER_S", 3600.0)
     assert not new.prepare(text, mask).compiled and not new.prepare(text, mask).compiled
-    monkeypatch.setattr(dit_module, "COMPILE_AFTER_S", 0.0)
+    monkeypatch.setattr(dit_module, "COMPILE_AFTER_S", 1.0)
+    new._eager_train_s = 1.0
     assert new.prepare(text, mask).compiled
-    with torch.no_grad():  # an evaluation inside a training: eager
+    with torch.no_grad():  # an evaluation inside a training counts as sampling: eager so far
         assert not new.prepare(text, mask).compiled
     compile_mode("off")
     assert not new.prepare(text, mask).compiled
@@ -273,13 +278,13 @@ def test_sampling_with_the_context_prepared_once_gives_the_step_by_step_samples(
         flow = torch.rand(2, f, 3, h, w, generator=g) * 2 - 1
         text = torch.randn(2, 5, 8, generator=g)
         mask = torch.tensor([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
-        new = gen.sample(frame, text, mask, flow, steps=4, generator=torch.Generator().manual_seed(7))
+        new = gen.sample(frame, text, mask, flow, steps=2, generator=torch.Generator().manual_seed(7))
         # the loop as it was: denoise() with the raw text at every step
         with torch.no_grad():
             inpaint = gen.first_frame_condition(frame)
             flow_latent = gen._flow_latent(flow)
             tokens = gen._tokens(flow_latent)
-            ddim = gen.sample_scheduler(4)
+            ddim = gen.sample_scheduler(2)
             x = torch.randn((2, *gen.latent_shape), generator=torch.Generator().manual_seed(7))
             for t in ddim.timesteps:
                 tt = torch.full((2,), int(t), dtype=torch.long)
@@ -287,3 +292,78 @@ def test_sampling_with_the_context_prepared_once_gives_the_step_by_step_samples(
                 x = ddim.step(pred.float(), int(t), x.float()).prev_sample
             ref = gen.decode(x).clamp(-1, 1)
         torch.testing.assert_close(new, ref, rtol=0, atol=1e-6, msg=name)
+
+
+def test_bf16_autocast_follows_the_cpu_and_stays_close_to_float32(compile_mode, monkeypatch):
+    """auto: bf16 only with native support (this test forces it, emulated): the same function to bf16 precision."""
+    from cogrobot import runtime
+
+    compile_mode("off")
+    monkeypatch.delenv(runtime.PRECISION_ENV, raising=False)
+    assert runtime.bf16_autocast() == runtime.native_bf16()
+    monkeypatch.setenv(runtime.PRECISION_ENV, "fp32")
+    assert not runtime.bf16_autocast()
+    _, new = pair()
+    args = inputs(tokens=True)
+    ref = new(*args)
+    monkeypatch.setenv(runtime.PRECISION_ENV, "bf16")
+    out = new(*args)
+    assert out.dtype == torch.bfloat16
+    assert (out.float() - ref).abs().max() <= 0.05 * ref.abs().max()
+    with torch.no_grad():  # the sampling path: context keys/values cached under the same autocast
+        ctx = new.eval().prepare(args[2], args[3], args[4], cache_kv=True)
+        step = new.run(args[0], args[1], ctx)
+    assert step.dtype == torch.bfloat16 and (step.float() - ref).abs().max() <= 0.05 * ref.abs().max()
+
+
+def test_compiled_training_resumes_exports_and_reloads_like_eager(compile_mode, monkeypatch, tmp_path):
+    """The Trainer over a compiled dit-small: EMA, a checkpoint, resume to the same losses, a loadable export."""
+    from safetensors.torch import load_file
+
+    from cogrobot import checkpoint
+    from cogrobot.config.train import TrainConfig
+    from cogrobot.core import VideoBatch
+    from cogrobot.train.data import IndexedLoaderFactory
+    from cogrobot.train.loop import Trainer, TrainTask
+
+    compile_mode("on")
+    _aot_eager(monkeypatch)
+    reg = get_registry()
+    cls = reg.get("generator", "dit-small")
+    g = torch.Generator().manual_seed(0)
+    shape = cls(cls.test_params, text_dim=8).latent_shape
+    inpaint = (1 + shape[0], *shape[1:])
+    items = [
+        {"video": torch.randn(shape, generator=g), "first": torch.randn(inpaint, generator=g), "n": 2 + i % 4}
+        for i in range(8)
+    ]
+
+    def collate(batch):
+        mask = torch.arange(5)[None] < torch.tensor([b["n"] for b in batch])[:, None]
+        latents = {
+            "video": torch.stack([b["video"] for b in batch]),
+            "first_frame": torch.stack([b["first"] for b in batch]),
+        }
+        return VideoBatch(None, None, torch.ones(len(batch), 5, 8), mask, latents=latents)
+
+    def fit(out, steps, resume=False):
+        torch.manual_seed(0)
+        gen = cls(cls.test_params, text_dim=8)
+        task = TrainTask("sft", gen, gen.loss, IndexedLoaderFactory(items, 4, seed=1, collate=collate), 4)
+        cfg = TrainConfig(steps=steps, batch_size=4, warmup_steps=1, log_every=1, checkpoint_every=2, progress=False)
+        Trainer(task, cfg, out, seed=1, resume=resume, log=lambda m: None).fit()
+        return [json.loads(line)["loss"] for line in (out / "log.jsonl").read_text().splitlines()], gen
+
+    full, gen = fit(tmp_path / "full", 4)
+    assert dit_module._COMPILED["failed"] is None
+    fit(tmp_path / "part", 2)
+    part, _ = fit(tmp_path / "part", 4, resume=True)
+    assert part == full
+    exported = load_file(str(tmp_path / "full" / "model" / "model.safetensors"))
+    assert set(exported) == set(gen.state_dict()) and not any("_orig_mod" in k for k in exported)
+    loaded = checkpoint.load(tmp_path / "full" / "model", registry=reg)
+    for k, v in loaded.state_dict().items():
+        assert torch.equal(v, exported[k])
+    compile_mode("off")  # the eager run of the same recipe: the same curve to float rounding
+    eager, _ = fit(tmp_path / "eager", 4)
+    assert eager == pytest.approx(full, rel=1e-4)

@@ -107,11 +107,11 @@ def test_cli_threads_and_compile_options_hold_for_the_command_only(policy, tmp_p
 
     policy.setattr(runtime, "configure_threads", spy)
     before = torch.get_num_threads()
-    r = CliRunner().invoke(main, ["--threads", "1", "--compile", "off", "registry", "check"])
+    r = CliRunner().invoke(main, ["--threads", "1", "--compile", "off", "plugins", "list"])
     assert r.exit_code == 0, r.output
     assert seen == {"threads": 1, "compile": "off"}
     assert torch.get_num_threads() == before and runtime.compile_mode() == "auto"  # put back afterwards
-    r = CliRunner().invoke(main, ["--threads", "0", "registry", "check"])
+    r = CliRunner().invoke(main, ["--threads", "0", "plugins", "list"])
     assert r.exit_code == 2 and "--threads" in r.output
 
 

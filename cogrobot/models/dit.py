@@ -18,8 +18,10 @@ conditioner tokens is computed once (:meth:`VideoDiT.prepare`) and shared by eve
 VideoDiT of a shape, parameters as inputs (state-dict names, EMA and checkpoints are untouched).
 :func:`cogrobot.runtime.compile_mode` decides: ``off``; ``on`` (training and sampling); ``auto``
 (the default) compiles a training once it has spent :data:`COMPILE_AFTER_S` seconds in eager steps,
-so a short run never pays the compile and a long one earns it back. A compile that fails warns once
-and the process stays eager.
+and sampling once the model has spent as long in eager evaluations (a closed-loop evaluation plans
+hundreds of times), so a short run never pays the compile and a long one earns it back. A compile that fails warns once
+and the process stays eager. On a CPU with native bf16 (AVX512-BF16, AMX) the core runs under bf16
+autocast (:func:`cogrobot.runtime.bf16_autocast`); elsewhere it stays float32.
 """
 
 from __future__ import annotations
@@ -177,6 +179,7 @@ class VideoDiT(nn.Module):
         self.final = FinalLayer(hidden_size, p, out_channels)
         self._last_train_call: float | None = None  # auto compile: when the last training step began
         self._eager_train_s = 0.0  # and the eager training seconds so far
+        self._eager_sample_s = 0.0  # the eager seconds of evaluations outside training (sampling)
 
     def forward(
         self,
@@ -211,7 +214,10 @@ class VideoDiT(nn.Module):
         if compiled or not bool(ctx_mask.all()):  # attend to all video tokens and the real context tokens
             keep = torch.cat([ctx_mask.new_ones(ctx_mask.shape[0], self.pos.shape[1]), ctx_mask], dim=1)
             mask = keep[:, None, None, :]  # (B, 1, 1, N + L') broadcast over heads and queries
-        kv = [block.context_kv(ctx) for block in self.blocks] if cache_kv else None
+        kv = None
+        if cache_kv:
+            with _autocast(ctx):
+                kv = [block.context_kv(ctx) for block in self.blocks]
         return DiTContext(self.text_pool(pooled), ctx, mask, kv, compiled)
 
     def run(self, x: torch.Tensor, t: torch.Tensor, context: DiTContext) -> torch.Tensor:
@@ -219,14 +225,22 @@ class VideoDiT(nn.Module):
         if tuple(x.shape[2:]) != tuple(self.latent_size):
             raise ValueError(f"latent grid {tuple(x.shape[2:])} differs from the configured {tuple(self.latent_size)}")
         c = self.t_embed(t) + context.c_text  # (B, D)
-        if context.compiled and _COMPILED["failed"] is None:
-            try:
-                return _compiled_core()(self, x, c, context.ctx, context.mask, context.kv)
-            except Exception as exc:  # any compiler failure: warn once, stay eager
-                first = (str(exc).strip().splitlines() or [""])[0][:300]
-                _COMPILED["failed"] = f"{type(exc).__name__}: {first}"
-                warnings.warn(f"torch.compile of the DiT failed, running eagerly: {_COMPILED['failed']}", stacklevel=2)
-        return self._core(x, c, context.ctx, context.mask, context.kv)
+        with _autocast(x):
+            if context.compiled and _COMPILED["failed"] is None:
+                try:
+                    return _compiled_core()(self, x, c, context.ctx, context.mask, context.kv)
+                except Exception as exc:  # any compiler failure: warn once, stay eager
+                    first = (str(exc).strip().splitlines() or [""])[0][:300]
+                    _COMPILED["failed"] = f"{type(exc).__name__}: {first}"
+                    warnings.warn(
+                        f"torch.compile of the DiT failed, running eagerly: {_COMPILED['failed']}", stacklevel=2
+                    )
+            if self.training and torch.is_grad_enabled():
+                return self._core(x, c, context.ctx, context.mask, context.kv)
+            t0 = time.perf_counter()
+            out = self._core(x, c, context.ctx, context.mask, context.kv)
+            self._eager_sample_s += time.perf_counter() - t0
+            return out
 
     def _core(self, x, c, ctx, mask, kv):
         """Patch embedding, blocks and output layer: the part torch.compile takes (static shapes)."""
@@ -244,13 +258,18 @@ class VideoDiT(nn.Module):
         mode = runtime.compile_mode()
         if mode != "auto":
             return mode == "on"
-        if not (self.training and torch.is_grad_enabled()):
-            return False
+        if not (self.training and torch.is_grad_enabled()):  # sampling: its own eager seconds (see run)
+            return self._eager_sample_s >= COMPILE_AFTER_S
         now = time.perf_counter()
         if self._last_train_call is not None and now - self._last_train_call < _STEP_GAP_S:
             self._eager_train_s += now - self._last_train_call
         self._last_train_call = now
         return self._eager_train_s >= COMPILE_AFTER_S
+
+
+def _autocast(x: torch.Tensor):
+    """CPU bf16 autocast where the CPU has native bf16 (or COGROBOT_PRECISION=bf16), else a no-op context."""
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=x.device.type == "cpu" and runtime.bf16_autocast())
 
 
 def _compiled_core():
