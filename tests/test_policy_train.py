@@ -77,3 +77,61 @@ def test_diffusion_policy_task_has_no_goals(tmp_path, tiny):
     batch = next(iter(task.loader(0)))
     assert batch.goal is None and batch.actions.shape == (8, TINY["horizon"], 4)
     assert torch.isfinite(task.loss(batch))
+
+
+def test_held_out_episodes_are_the_data_split_and_score_a_validation_curve(tmp_path, tiny):
+    from cogrobot.data.clips import split_episodes
+
+    episodes = tmp_path / "episodes"
+    eps = [synthetic_episode(10, size=24, seed=i, dim=5) for i in range(4)]
+    for i, ep in enumerate(eps):
+        write_episode(episodes / f"ep{i}.hdf5", ep)
+    sets = ["policy.val_fraction=0.25", "data.seed=3", "train.eval_every=1", "train.eval_clips=6", "train.steps=3"]
+    config = tiny.config(*sets, policy="goal-diffusion")
+    from cogrobot.policy.train import train_policy
+    from cogrobot.rundir import RunDir
+
+    summary = train_policy(Assembler(config, get_registry()), RunDir(tmp_path / "run"), episodes, log=lambda m: None)
+    out = tmp_path / "run" / "train" / "policy"
+    want = sorted(n for n, part in split_episodes([f"ep{i}" for i in range(4)], 0.25, 3).items() if part == "val")
+    data = json.loads((out / "data.json").read_text())
+    assert data["held_out"] == want and len(want) == 1 and data["files"] == 4 and data["train_files"] == 3
+    assert data["samples"] == 30 and data["val_samples"] == 10 and data["split_seed"] == 3
+    curve = [json.loads(line) for line in (out / "val.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in curve] == [1, 2, 3] and all(np.isfinite(r["open_loop_mse"]) for r in curve)
+    best = min(curve, key=lambda r: r["open_loop_mse"])
+    assert summary["validation"]["best_step"] == best["step"] and summary["validation"]["metric"] == "open_loop_mse"
+    held_out = json.loads((out / "open_loop.json").read_text())
+    assert held_out["held_out"]["open_loop_mse"] == pytest.approx(best["open_loop_mse"], rel=1e-5)  # the best model
+    policy = load_policy(tmp_path / "run", get_registry())
+    train_acts = np.concatenate([e.action for i, e in enumerate(eps) if f"ep{i}" not in want])
+    torch.testing.assert_close(policy.action_norm.min, torch.from_numpy(train_acts.min(0)))  # fitted without it
+    torch.testing.assert_close(policy.action_norm.max, torch.from_numpy(train_acts.max(0)))
+
+
+def test_held_out_split_is_disjoint_and_training_stops_when_the_held_out_error_stops_improving(tmp_path, tiny):
+    """patience=2 with a learning rate too small to move a float32 weight: the held-out error never improves
+    after its first evaluation, so the training stops at step 3 of 50 and keeps step 1's weights."""
+    from cogrobot.policy.train import build_policy_training, train_policy
+    from cogrobot.rundir import RunDir
+
+    episodes = tmp_path / "episodes"
+    for i in range(5):
+        write_episode(episodes / f"ep{i}.hdf5", synthetic_episode(8, size=24, seed=i, dim=5))
+    sets = ["policy.val_fraction=0.4", "train.eval_every=1", "train.eval_clips=4", "train.patience=2"]
+    sets += ["train.steps=50", "train.lr=1e-30", "train.warmup_steps=0", "train.checkpoint_every=100"]
+    config = tiny.config(*sets, policy="goal-diffusion")
+    _, data = build_policy_training(Assembler(config, get_registry()), episodes)
+    train_names, val_names = set(data.train.names), set(data.val.names)
+    assert val_names == set(data.held_out) and len(val_names) == 2 and not train_names & val_names
+    assert train_names | val_names == {f"ep{i}" for i in range(5)}
+    assert data.val.goals.augment == 0.0 and len(data.val) == 16
+
+    logs = []
+    summary = train_policy(Assembler(config, get_registry()), RunDir(tmp_path / "run"), episodes, log=logs.append)
+    assert summary["steps"] == 3 and summary["validation"]["best_step"] == 1, summary
+    assert summary["validation"]["stopped"] and any("stopped at step 3" in m for m in logs)
+    curve = [
+        json.loads(line) for line in (tmp_path / "run" / "train" / "policy" / "val.jsonl").read_text().splitlines()
+    ]
+    assert [r["step"] for r in curve] == [1, 2, 3] and len({r["open_loop_mse"] for r in curve}) == 1

@@ -39,6 +39,7 @@ COMMANDS = {
     "data": "cogrobot.cli.data:data",
     "train": "cogrobot.cli.train:train",
     "predict": "cogrobot.cli.predict:predict",
+    "policy": "cogrobot.cli.policy:policy",
     "teleop": "cogrobot.cli.teleop:teleop",
     "sim": "cogrobot.cli.sim:sim",
 }

@@ -28,9 +28,18 @@ import click
 @click.option("--runs", default=10, show_default=True, type=click.IntRange(1), help="Runs per seed.")
 @click.option("--max-steps", default=200, show_default=True, type=click.IntRange(1), help="Steps per episode.")
 @click.option(
-    "--replan-every", default=8, show_default=True, type=click.IntRange(1), help="Control steps between video plans."
+    "--replan-every",
+    default=None,
+    type=click.IntRange(1),
+    help="Control steps between video plans [default: the 'every' of the goal cache the policy trained on, else 8].",
 )
-@click.option("--goal-frame", default=-1, show_default=True, type=int, help="Predicted frame used as the goal.")
+@click.option(
+    "--goal-frame",
+    default=None,
+    type=int,
+    help="Predicted frame used as the goal [default: the policy's planner_goal_frame when it trained on one, "
+    "else -1, the last].",
+)
 @click.option(
     "--frame-interval",
     default=2,
@@ -90,6 +99,7 @@ def eval_cmd(
 ):
     """Reset the simulator per seed (seeds x runs), run the policy closed loop, report success rates."""
     from cogrobot.config import ClosedLoopConfig, apply_sets
+    from cogrobot.control.goal_cache import goal_settings
     from cogrobot.control.parallel import default_workers
     from cogrobot.control.trained import evaluate_trained
     from cogrobot.registry import get_registry
@@ -97,6 +107,7 @@ def eval_cmd(
     params = apply_sets({}, sets)
     if task is not None:
         params["task"] = task
+    replan_every, goal_frame = goal_settings(policy_path, replan_every, goal_frame, log=click.echo)
     cfg = ClosedLoopConfig(
         seeds=seeds,
         runs=runs,

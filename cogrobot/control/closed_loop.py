@@ -69,12 +69,19 @@ class EvalSpec:
     frame_interval: int = 2
 
     def load_policy(self, registry):
+        from cogrobot.control.planner import predicts_flow
         from cogrobot.core.errors import ConfigError
         from cogrobot.rundir import load_policy
 
         policy = load_policy(self.policy_path, registry)
         if policy.uses_goal and self.planner_spec in (None, "", "none"):
             raise ConfigError(f"policy '{policy.name}' is goal-conditioned: give --planner RUN or --planner oracle")
+        if policy.uses_goal_flow and not predicts_flow(self.planner_spec):
+            raise ConfigError(
+                f"policy '{policy.name}' sees the predicted flow (goal_flow '{policy.config.goal_flow}'), but "
+                f"planner '{self.planner_spec}' has no text-to-flow model to predict it (the oracle and SFT runs "
+                "have none); give a video run with a trained text-to-flow model"
+            )
         return policy
 
     def build(self, registry, policy=None) -> tuple[Simulator, Callable[[], object], Planner | None]:
@@ -143,18 +150,20 @@ def rollout(
         obs = sim.reset(env_seed)
         out.seconds["simulator"] += time.perf_counter() - t0
         controller.reset(env_seed)
-        plan, planned_at, goal = None, -cfg.replan_every, None
+        wants_flow = getattr(controller, "uses_goal_flow", False)  # the plan's flow frame goes with the goal
+        plan, planned_at, goal, goal_flow = None, -cfg.replan_every, None, None
         for step in range(cfg.max_steps):
             if planner is not None and controller.needs_plan and step - planned_at >= cfg.replan_every:
                 plan = planner.plan(obs.image, sim.instruction, step)
                 planned_at, goal = step, plan.goal(cfg.goal_frame)
+                goal_flow = plan.goal_flow(cfg.goal_frame) if wants_flow else None
                 for part, s in plan.seconds.items():
                     out.seconds[part] += s
             if record:
                 out.frames.append(obs.image)
                 out.plans.append(goal if goal is not None else np.zeros_like(obs.image))
             t0 = time.perf_counter()
-            action = controller.act(obs, goal)
+            action = controller.act(obs, goal, goal_flow) if wants_flow else controller.act(obs, goal)
             out.seconds["policy"] += time.perf_counter() - t0
             if not np.all(np.isfinite(action)):
                 raise FloatingPointError("policy returned a non-finite action")

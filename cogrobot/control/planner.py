@@ -24,7 +24,7 @@ from cogrobot.core import Simulator, TextEncoder, VideoGenerator
 from cogrobot.core.errors import ConfigError
 from cogrobot.data.clips import resize_frames
 from cogrobot.data.dataset import to_uint8, to_unit
-from cogrobot.rundir import RunDir
+from cogrobot.rundir import RunDir, VideoModels
 
 
 @dataclass
@@ -37,8 +37,17 @@ class Plan:
         """The goal frame: ``frames[index]`` (negative counts from the end)."""
         return self.frames[index]
 
+    def goal_flow(self, index: int) -> np.ndarray:
+        """The flow-video frame at the goal's index, ``flow_video[index]``, for policies that see the flow."""
+        if self.flow_video is None:
+            raise ValueError("the planner predicted no flow video (an oracle or SFT planner); the policy needs one")
+        return self.flow_video[index]
+
 
 class Planner(ABC):
+    #: Whether its plans hold a predicted flow video (``Plan.flow_video``), which flow-aware policies read.
+    predicts_flow: bool = False
+
     @abstractmethod
     def reset(self, seed: int, sim: Simulator) -> None:
         """Start an episode from ``sim.reset(seed)``'s state. May use ``sim``, must leave it reset to ``seed``."""
@@ -78,6 +87,7 @@ class VideoPlanner(Planner):
             self.flow.eval()
         self.steps, self.device = steps, device
         self.generator = torch.Generator(device="cpu")
+        self.predicts_flow = self.flow is not None
 
     def reset(self, seed: int, sim: Simulator) -> None:
         self.generator.manual_seed(int(seed))
@@ -154,7 +164,23 @@ def load_planner(
         return None
     if spec == "oracle":
         return OraclePlanner(frames=17, frame_interval=frame_interval)
-    models = RunDir(spec).load_video_models(registry, device=device)
+    return video_planner(spec, registry, steps=steps, device=device)[0]
+
+
+def video_planner(run, registry, *, steps: int = 10, device: str = "cpu") -> tuple[VideoPlanner, VideoModels]:
+    """The :class:`VideoPlanner` of video run directory ``run`` and the models it was made of."""
+    models = RunDir(run).load_video_models(registry, device=device)
     if models.video is None:
-        raise ConfigError(f"{spec}: no trained video model (flow-to-video or sft) to plan with")
-    return VideoPlanner(models.text_encoder, models.video, models.flow, steps=steps, device=device)
+        raise ConfigError(f"{run}: no trained video model (flow-to-video or sft) to plan with")
+    return VideoPlanner(models.text_encoder, models.video, models.flow, steps=steps, device=device), models
+
+
+def predicts_flow(spec: str | None) -> bool:
+    """Whether :func:`load_planner` ``(spec)`` makes plans with a flow video, known without loading a model.
+
+    A video run's planner does when the run has a trained text-to-flow model (the SFT baseline has none);
+    the oracle and no planner never do.
+    """
+    if spec in (None, "", "none", "oracle"):
+        return False
+    return RunDir(spec).training("text-to-flow").has_model()

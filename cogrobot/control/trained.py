@@ -55,6 +55,7 @@ def evaluate_trained(
     summary.update(
         policy=str(policy_path), planner=label, policy_type=kind, simulator=sim_name, task=task, workers=workers
     )
+    summary.update(replan_every=cfg.replan_every, goal_frame=cfg.goal_frame, max_steps=cfg.max_steps)
     write_json(out / "eval.json", summary)
     return summary, out
 

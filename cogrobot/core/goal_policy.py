@@ -3,6 +3,9 @@
 Images are (B, To, 3, H, W) float in [0, 1] (To = history length), joint state (B, To, Ds),
 goal (B, 3, H, W) or None for policies without a goal, actions (B, Ta, Da) in raw units: the
 policy normalises internally with statistics given by :meth:`set_normalizer` and saved with it.
+A policy whose ``uses_goal_flow`` is True also takes ``goal_flow`` (B, 3, H, W) in [0, 1]: the
+planner's predicted flow-video frame at the goal's index (``PolicyBatch.goal_flow`` in training,
+the ``goal_flow`` keyword of :meth:`GoalPolicy.predict`); callers pass it only to such policies.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ class PolicyBatch:
     state: torch.Tensor  # (B, To, Ds)
     actions: torch.Tensor  # (B, Ta, Da)
     goal: torch.Tensor | None = None  # (B, 3, H, W) in [0, 1]
+    goal_flow: torch.Tensor | None = None  # (B, 3, H, W) in [0, 1]: predicted flow-video frame (uses_goal_flow)
 
 
 class GoalPolicy(Component, nn.Module, ABC):
@@ -40,6 +44,11 @@ class GoalPolicy(Component, nn.Module, ABC):
     @property
     def uses_goal(self) -> bool:
         return True
+
+    @property
+    def uses_goal_flow(self) -> bool:
+        """Whether :meth:`predict` also needs the plan's flow-video frame at the goal's index (``goal_flow``)."""
+        return False
 
     @property
     @abstractmethod
@@ -71,9 +80,10 @@ class GoalPolicy(Component, nn.Module, ABC):
         state: torch.Tensor,
         goal: torch.Tensor | None = None,
         *,
+        goal_flow: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """(B, To, 3, H, W), (B, To, Ds), (B, 3, H, W) | None -> (B, Ta, Da) action chunk."""
+        """(B, To, 3, H, W), (B, To, Ds), (B, 3, H, W) | None [, goal_flow (B, 3, H, W)] -> (B, Ta, Da) chunk."""
 
     def reset(self) -> None:
         """Forget any state kept between calls (start of an episode)."""

@@ -12,6 +12,10 @@ predicts again. An eval loop uses it like this::
         goal = planner.goal(obs) if ctrl.needs_plan else goal   # only when a new chunk is due
         obs = sim.step(ctrl.act(obs, goal))
 
+A policy that also sees the predicted flow (``uses_goal_flow``, the ``goal_flow`` config field) takes
+the plan's flow-video frame at the goal's index as well: ``ctrl.act(obs, goal, goal_flow)``; the
+controller's ``uses_goal_flow`` tells the eval loop to pass it.
+
 ``act`` raises :class:`~cogrobot.policy.model.NonFiniteActionError` when the policy predicts NaN
 or inf; the eval loop ends the episode as failed and counts it.
 """
@@ -56,31 +60,45 @@ class RecedingHorizon:
         self.policy.reset()
 
     @property
+    def uses_goal_flow(self) -> bool:
+        """Whether :meth:`act` needs the plan's flow-video frame beside the goal when it plans a chunk."""
+        return self.policy.uses_goal_flow
+
+    @property
     def needs_plan(self) -> bool:
         """True when the next :meth:`act` predicts a new chunk (the moment a planner should give a goal)."""
         return not self.queue
 
-    def act(self, obs: Observation, goal: np.ndarray | None = None) -> np.ndarray:
-        """One control step: (H, W, 3) uint8 frame + (Ds,) qpos [+ (H', W', 3) uint8 goal] -> (Da,) action."""
+    def act(self, obs: Observation, goal: np.ndarray | None = None, goal_flow: np.ndarray | None = None) -> np.ndarray:
+        """One control step: (H, W, 3) uint8 frame + (Ds,) qpos [+ (H', W', 3) uint8 goal [+ flow-video frame,
+        the same layout]] -> (Da,) action. Goal and flow frame are read only when a new chunk is planned."""
         frame = resize_frames(obs.image[None], self.policy.image_size)[0]
         self.history.append((frame, np.asarray(obs.qpos, dtype=np.float32)))
         while len(self.history) < self.policy.obs_steps:
             self.history.appendleft(self.history[0])
         if not self.queue:
-            self._replan(goal)
+            self._replan(goal, goal_flow)
         return self.queue.popleft()
 
-    def _replan(self, goal: np.ndarray | None) -> None:
+    def _image(self, frame: np.ndarray) -> torch.Tensor:
+        """(H, W, 3) uint8 -> (1, 3, S, S) in [0, 1], resized as the training frames were."""
+        return to_tensor(resize_frames(np.asarray(frame)[None], self.policy.image_size)).to(self.device)
+
+    def _replan(self, goal: np.ndarray | None, goal_flow: np.ndarray | None = None) -> None:
         if self.policy.uses_goal and goal is None:
             raise ValueError(f"policy '{self.policy.name}' needs a goal frame to plan a new chunk")
+        if self.policy.uses_goal_flow and goal_flow is None:
+            raise ValueError(
+                f"policy '{self.policy.name}' (goal_flow '{self.policy.config.goal_flow}') needs the plan's "
+                "flow-video frame beside the goal; the planner gave none"
+            )
         frames = np.stack([f for f, _ in self.history])
         images = to_tensor(frames)[None].to(self.device)  # (1, To, 3, S, S)
         state = torch.from_numpy(np.stack([q for _, q in self.history]))[None].to(self.device)  # (1, To, Ds)
-        goal_t = None
-        if self.policy.uses_goal:
-            goal_t = to_tensor(resize_frames(np.asarray(goal)[None], self.policy.image_size)).to(self.device)
+        goal_t = self._image(goal) if self.policy.uses_goal else None
+        extra = {"goal_flow": self._image(goal_flow)} if self.policy.uses_goal_flow else {}
         start = time.perf_counter()
-        chunk = self.policy.predict(images, state, goal_t, generator=self.generator)[0].cpu().numpy()
+        chunk = self.policy.predict(images, state, goal_t, generator=self.generator, **extra)[0].cpu().numpy()
         self.predict_seconds += time.perf_counter() - start
         self.predictions += 1
         self.last_chunk = chunk

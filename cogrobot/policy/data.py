@@ -13,12 +13,26 @@ sample. ``n`` depends only on ``(seed, epoch, sample index)``, so a dataset is d
 a seed and draws fresh goals each epoch (:meth:`PolicyDataset.set_epoch`; the loader factory calls it).
 Frames are resized once when the dataset is built, with :func:`resize_frames`, which the
 closed-loop controller uses too, so training and control see identically processed images.
+
+Where the goal comes from is a :class:`GoalSource` (the policy's config fields, :meth:`GoalSource.of`):
+
+- ``real`` (default): the frame above;
+- ``planner``: from a goal cache (:mod:`cogrobot.policy.goals`), the frame of the latest plan made at
+  or before t that lies closest to ``min(t + n, T-1)`` (or a fixed frame index of it); a fraction
+  ``real_fraction`` of the samples, drawn per (seed, epoch, index), keeps the real frame;
+- ``augment`` > 0: the goal goes through :func:`cogrobot.policy.augment.augment_goal`, its draws seeded
+  by (seed, epoch, index);
+- ``flow``: the sample also holds ``goal_flow`` (3, S, S), the flow-video frame of the same plan and
+  index (for a real goal, of the plan frame closest to it).
 """
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 import torch
@@ -27,6 +41,8 @@ from torch.utils.data import Dataset
 from cogrobot.core import Episode, PolicyBatch
 from cogrobot.core.errors import DataError
 from cogrobot.data.clips import resize_frames as clip_resize
+from cogrobot.policy.augment import augment_goal
+from cogrobot.policy.goals import EpisodePlans, GoalCache, pick
 
 
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
@@ -42,8 +58,47 @@ def to_tensor(frames: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(frames)).movedim(-1, -3).float().div_(255.0)
 
 
+@dataclass(frozen=True)
+class GoalSource:
+    """Where training goals come from (see the module docstring); the default is the real frame t+n."""
+
+    kind: Literal["real", "planner"] = "real"
+    cache: GoalCache | None = None  # needed by kind 'planner' and by flow
+    real_fraction: float = 0.0  # kind 'planner': this fraction of samples keeps the real frame
+    fixed_frame: int | None = None  # kind 'planner': this plan frame index instead of the closest to t+n
+    augment: float = 0.0  # goal augmentation strength (0: none)
+    flow: bool = False  # also give the plan's flow-video frame at the goal's index
+
+    def __post_init__(self):
+        if self.cache is None and (self.kind == "planner" or self.flow):
+            raise ValueError("planner goals and goal flow frames need a goal cache")
+
+    @property
+    def uses_plans(self) -> bool:
+        return self.cache is not None and (self.kind == "planner" or self.flow)
+
+    @classmethod
+    def of(cls, policy) -> GoalSource:
+        """The goal source ``policy``'s config asks for (its goal cache opened; no goals: the default)."""
+        cfg = policy.config
+        if not policy.uses_goal:
+            return cls()
+        planner, flow = cfg.goal_source == "planner", policy.uses_goal_flow
+        return cls(
+            kind=cfg.goal_source,
+            cache=GoalCache(cfg.goal_cache) if planner or flow else None,
+            real_fraction=cfg.real_goal_fraction,
+            fixed_frame=cfg.planner_goal_frame,
+            augment=cfg.goal_augment,
+            flow=flow,
+        )
+
+
 class PolicyDataset(Dataset):
-    """Map-style dataset of (history, goal, chunk) samples over in-memory episodes; see the module docstring."""
+    """Map-style dataset of (history, goal, chunk) samples over in-memory episodes; see the module docstring.
+
+    ``names`` name the episodes in the goal cache (needed when ``goals`` reads plans from it).
+    """
 
     def __init__(
         self,
@@ -56,6 +111,8 @@ class PolicyDataset(Dataset):
         camera: str | None = None,
         seed: int = 0,
         with_goal: bool = True,
+        goals: GoalSource | None = None,
+        names: Sequence[str] | None = None,
     ):
         if not episodes:
             raise DataError("the policy dataset got no episodes")
@@ -63,17 +120,29 @@ class PolicyDataset(Dataset):
             raise ValueError(f"goal_horizon must be >= 1, got {goal_horizon}")
         self.n_obs_steps, self.horizon, self.image_size = n_obs_steps, horizon, image_size
         self.goal_horizon, self.seed, self.with_goal, self.epoch = goal_horizon, seed, with_goal, 0
-        self.frames, self.qpos, self.actions = [], [], []
+        self.goals = goals if goals is not None and with_goal else GoalSource()
+        if names is not None and len(names) != len(episodes):
+            raise ValueError(f"{len(names)} names for {len(episodes)} episodes")
+        self.names: list[str] = []
+        self.frames, self.qpos, self.actions, self.plans = [], [], [], []
         for i, ep in enumerate(episodes):
-            self.add_episode(ep, camera, source=f"episode {i}")
+            self.add_episode(ep, camera, source=f"episode {i}", name=names[i] if names is not None else None)
         lengths = np.array([len(a) for a in self.actions])
         self.offsets = np.concatenate([[0], np.cumsum(lengths)])  # sample k belongs to episode searchsorted(k)
 
     @classmethod
-    def from_files(cls, paths: Sequence[str | os.PathLike], *, camera: str | None = None, **kwargs) -> PolicyDataset:
+    def from_files(
+        cls,
+        paths: Sequence[str | os.PathLike],
+        *,
+        camera: str | None = None,
+        names: Sequence[str] | None = None,
+        **kwargs,
+    ) -> PolicyDataset:
         """Read episode files (HDF5, ALOHA layout) one at a time, keeping only resized frames of ``camera``.
 
-        ``camera=None`` takes each file's first camera (and reads no other).
+        ``camera=None`` takes each file's first camera (and reads no other). ``names``: the episodes'
+        names in the goal cache (default: the file stems).
         """
         from cogrobot.data.episodes import episode_cameras, read_episode
 
@@ -85,13 +154,30 @@ class PolicyDataset(Dataset):
         paths = list(paths)
         if not paths:
             raise DataError("the policy dataset got no episode files")
-        self = cls([read(paths[0])], **kwargs)
-        for path in paths[1:]:
-            self.add_episode(read(path), None, source=str(path))
+        names = list(names) if names is not None else [os.path.splitext(os.path.basename(p))[0] for p in paths]
+        if len(names) != len(paths):
+            raise ValueError(f"{len(names)} names for {len(paths)} episode files")
+        goals = kwargs.get("goals")
+        if goals is not None and goals.uses_plans and kwargs.get("with_goal", True):
+            goals.cache.check(names, paths, flow=goals.flow, camera=camera)
+        self = cls([read(paths[0])], names=names[:1], **kwargs)
+        for path, name in zip(paths[1:], names[1:]):
+            self.add_episode(read(path), None, source=str(path), name=name)
         self.offsets = np.concatenate([[0], np.cumsum([len(a) for a in self.actions])])
         return self
 
-    def add_episode(self, ep: Episode, camera: str | None, source: str) -> None:
+    def view(self, **goals) -> PolicyDataset:
+        """The same episodes (shared, not copied) with the goal source's fields ``goals`` changed.
+
+        E.g. ``view(augment=0.0)`` for validation, ``view(kind="real")`` for real goals next to planner ones.
+        """
+        other = copy.copy(self)
+        other.goals = replace(self.goals, **goals)
+        if other.goals.uses_plans and not self.goals.uses_plans:
+            raise ValueError("a view cannot add plans the dataset did not load")
+        return other
+
+    def add_episode(self, ep: Episode, camera: str | None, source: str, name: str | None = None) -> None:
         if len(ep) == 0:
             raise DataError(f"{source}: empty episode")
         if self.actions and (
@@ -104,6 +190,25 @@ class PolicyDataset(Dataset):
         self.frames.append(resize_frames(ep.camera(camera), self.image_size))
         self.qpos.append(np.asarray(ep.qpos, dtype=np.float32))
         self.actions.append(np.asarray(ep.action, dtype=np.float32))
+        self.names.append(name if name is not None else source)
+        self.plans.append(self._load_plans(name, source, len(ep)) if self.goals.uses_plans else None)
+
+    def _load_plans(self, name: str | None, source: str, length: int) -> EpisodePlans:
+        """The cache's plans of episode ``name``, their frames resized to the policy's size."""
+        if name is None:
+            raise DataError(f"{source}: planner goals need the episode's name in the goal cache")
+        cache = self.goals.cache
+        plans = cache.episode(name, flow=self.goals.flow)
+        if len(plans.steps) == 0 or plans.steps[0] != 0 or plans.steps[-1] >= length:
+            raise DataError(f"{cache.root}: episode '{name}' has plans at {plans.steps.tolist()} for {length} steps")
+
+        def sized(video):  # (P, F, h, w, 3) -> (P, F, S, S, 3)
+            p, f = video.shape[:2]
+            return resize_frames(video.reshape(p * f, *video.shape[2:]), self.image_size).reshape(
+                p, f, self.image_size, self.image_size, 3
+            )
+
+        return EpisodePlans(plans.steps, sized(plans.frames), sized(plans.flow) if plans.flow is not None else None)
 
     # ------------------------------------------------------------------ sizes and statistics
     @property
@@ -144,6 +249,25 @@ class PolicyDataset(Dataset):
         rng = np.random.default_rng((self.seed, self.epoch, index))
         return int(rng.integers(1, self.goal_horizon + 1))
 
+    def goal_rng(self, index: int, stream: int) -> np.random.Generator:
+        """Stream 1 (real or planner goal) or 2 (augmentation) of a sample: a function of (seed, epoch, index)."""
+        return np.random.default_rng((self.seed, self.epoch, index, stream))
+
+    def goal(self, index: int) -> tuple[np.ndarray, int, np.ndarray | None, bool]:
+        """(goal frame (S, S, 3) uint8, the step it shows, flow-video frame or None, whether it is real)."""
+        ep, t = self.locate(index)
+        length, g = len(self.actions[ep]), self.goals
+        target = min(t + self.goal_offset(index), length - 1)
+        real = g.kind == "real" or (g.real_fraction > 0 and self.goal_rng(index, 1).random() < g.real_fraction)
+        if not g.uses_plans:
+            return self.frames[ep][target], target, None, True
+        plans, interval = self.plans[ep], g.cache.frame_interval
+        i, j = pick(plans.steps, t, target, interval, plans.frames.shape[1], None if real else g.fixed_frame)
+        flow = plans.flow[i, j] if g.flow else None
+        if real:
+            return self.frames[ep][target], target, flow, True
+        return plans.frames[i, j], int(plans.steps[i]) + j * interval, flow, False
+
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         ep, t = self.locate(index)
         length = len(self.actions[ep])
@@ -155,22 +279,35 @@ class PolicyDataset(Dataset):
             "actions": torch.from_numpy(self.actions[ep][chunk]),  # (Ta, Da)
         }
         if self.with_goal:
-            n = self.goal_offset(index)
-            sample["goal"] = to_tensor(self.frames[ep][min(t + n, length - 1)])  # (3, S, S)
-            sample["goal_step"] = torch.tensor(min(t + n, length - 1))
+            frame, step, flow, _ = self.goal(index)
+            if self.goals.augment > 0:
+                img = augment_goal(frame, self.goals.augment, self.goal_rng(index, 2))
+                sample["goal"] = torch.from_numpy(img).permute(2, 0, 1).contiguous()  # (3, S, S)
+            else:
+                sample["goal"] = to_tensor(frame)  # (3, S, S)
+            sample["goal_step"] = torch.tensor(step)
+            if flow is not None:
+                sample["goal_flow"] = to_tensor(flow)  # (3, S, S)
         return sample
 
 
 def collate(samples: list[dict[str, torch.Tensor]]) -> PolicyBatch:
-    """Stack samples into a :class:`PolicyBatch` (goal None when the samples have none)."""
+    """Stack samples into a :class:`PolicyBatch` (goal and goal_flow None when the samples have none)."""
     stack = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
-    return PolicyBatch(images=stack["images"], state=stack["state"], actions=stack["actions"], goal=stack.get("goal"))
+    return PolicyBatch(
+        images=stack["images"],
+        state=stack["state"],
+        actions=stack["actions"],
+        goal=stack.get("goal"),
+        goal_flow=stack.get("goal_flow"),
+    )
 
 
 def dataset_for(
     policy, episodes: Sequence[Episode] | None = None, paths: Sequence[str | os.PathLike] | None = None, **kwargs
 ) -> PolicyDataset:
-    """A dataset shaped for ``policy``: its To, Ta, image size, whether it uses a goal and its goal horizon."""
+    """A dataset shaped for ``policy``: its To, Ta, image size, whether it uses a goal, its goal horizon and
+    the goal source its config asks for (:meth:`GoalSource.of`; ``goals=`` overrides it)."""
     shape = {
         "n_obs_steps": policy.obs_steps,
         "horizon": policy.action_steps,
@@ -179,6 +316,8 @@ def dataset_for(
         "goal_horizon": getattr(policy.config, "goal_horizon", 1),
         **kwargs,
     }
+    if "goals" not in shape:
+        shape["goals"] = GoalSource.of(policy)
     if (episodes is None) == (paths is None):
         raise ValueError("give exactly one of episodes or paths")
     if paths is not None:

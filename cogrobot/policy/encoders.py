@@ -1,6 +1,7 @@
 """Image encoders of the policies: torchvision's ResNet-18, random init or weights from a local file.
 
-(N, 3, H, W) float in [0, 1] -> (N, 512) features (global average pool of the last stage). Inputs
+(N, 3, H, W) float in [0, 1] -> (N, 512) features (``in_channels=6``: two RGB images stacked on the
+channel axis, the stem convolution widened) (global average pool of the last stage). Inputs
 are normalised with the ImageNet statistics that torchvision's weights expect. Nothing is ever
 downloaded: ``weights`` is a path to a safetensors file holding a ``resnet18`` state dict (the
 ``fc.*`` head is ignored). With ``norm="group"`` every BatchNorm is replaced by GroupNorm
@@ -128,23 +129,47 @@ def _batch_gemm_convs(module: nn.Module) -> None:
             _batch_gemm_convs(child)
 
 
-class ResNet18Encoder(nn.Module):
-    """(N, 3, H, W) in [0, 1] -> (N, 512). Any H, W >= 32 works; the policy feeds its ``image_size``."""
+def _widen_stem(net: nn.Module, in_channels: int, loaded: bool) -> None:
+    """Give the first convolution ``in_channels`` inputs; the first three keep its (loaded) RGB filters.
 
-    def __init__(self, norm: str = "group", weights: str | None = None, field: str = "weights"):
+    The extra input channels start at zero when weights were loaded (the network first behaves as the
+    loaded one), else with torchvision's own initialisation of a fresh convolution.
+    """
+    old = net.conv1
+    conv = nn.Conv2d(in_channels, old.out_channels, old.kernel_size, old.stride, old.padding, bias=False)
+    with torch.no_grad():
+        if loaded:
+            conv.weight.zero_()
+        else:
+            nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
+        conv.weight[:, :3] = old.weight
+    net.conv1 = conv
+
+
+class ResNet18Encoder(nn.Module):
+    """(N, C, H, W) in [0, 1] -> (N, 512), C = ``in_channels`` (3: one RGB image; 6: two stacked, e.g. the
+    goal and a flow-video frame). Any H, W >= 32 works; the policy feeds its ``image_size``. Every group of
+    three channels is normalised with the ImageNet statistics."""
+
+    def __init__(self, norm: str = "group", weights: str | None = None, field: str = "weights", in_channels: int = 3):
         super().__init__()
         from torchvision.models import resnet18
 
+        if in_channels < 3 or in_channels % 3:
+            raise ValueError(f"in_channels must be a multiple of 3 (RGB images), got {in_channels}")
         net = resnet18(weights=None)
         if weights:
             _load_weights(net, weights, field)
+        if in_channels != 3:
+            _widen_stem(net, in_channels, loaded=bool(weights))
         if norm == "group":
             _batchnorm_to_groupnorm(net)
         _batch_gemm_convs(net)
         net.fc = nn.Identity()
         self.net = net
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        reps = in_channels // 3
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN * reps).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD * reps).view(1, -1, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.net(((images - self.mean) / self.std).contiguous(memory_format=torch.channels_last))

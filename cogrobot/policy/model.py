@@ -13,6 +13,13 @@ Shapes (B batch, To = n_obs_steps, Ta = horizon, Da/Ds action/state size, S = im
 
 ``diffusion-policy`` is the same class with ``uses_goal`` False: no goal encoder, no goal features
 in c, and the goal argument ignored.
+
+With ``goal_flow`` set the policy also sees the planner's predicted flow-video frame at the goal's
+index: ``channels`` stacks it beside the goal, (B, 6, S, S) into a goal encoder whose stem takes 6
+channels (one pass, pixel-aligned fusion, 9k more parameters); ``encoder`` gives it a ResNet-18 of its
+own, whose 512 features join c. The training-data fields (goal_source, goal_cache, real_goal_fraction,
+planner_goal_frame, goal_augment, val_fraction) are read by :mod:`cogrobot.policy.data` and
+:mod:`cogrobot.policy.train`; the network ignores them.
 """
 
 from __future__ import annotations
@@ -78,6 +85,14 @@ class DiffusionPolicyConfig(ComponentConfig):
         description="Augmentation: the encoders see a crop of side round(ratio * image_size), at a random place "
         "per frame in training and in the centre at inference (Diffusion Policy's random crop); 1 = no crop.",
     )
+    val_fraction: float = Field(
+        0.0,
+        ge=0,
+        lt=1,
+        description="Training: fraction of the episode files held out (split by name with data.seed, as "
+        "'cogrobot data prepare' splits) and scored by open-loop action error every train.eval_every steps; "
+        "the normalisers are fitted on the rest. 0 = train on every episode.",
+    )
 
     @field_validator("n_action_steps")
     @classmethod
@@ -123,6 +138,54 @@ class GoalDiffusionConfig(DiffusionPolicyConfig):
         description="n_max: training goals are frame t+n, n ~ U{1..n_max}, of the same episode. The default is "
         "a 17-frame predicted clip at frame interval 2 (16 x 2 steps); a planner should pick goals this far ahead.",
     )
+    goal_flow: Literal["none", "channels", "encoder"] = Field(
+        "none",
+        description="Also see the plan's predicted flow-video frame at the goal's index: 'channels' stacks it "
+        "beside the goal as 3 more input channels of the goal encoder, 'encoder' gives it a ResNet-18 of its own "
+        "(512 more condition features); 'none' = goal image only. Needs goal_cache (training) and a planner with "
+        "a text-to-flow model (control).",
+    )
+    goal_source: Literal["real", "planner"] = Field(
+        "real",
+        description="Training goals: 'real' = the episode's own frame t+n; 'planner' = a frame the planner "
+        "predicted on the training episode (goal_cache): of the latest plan made at or before t, the frame "
+        "closest to t+n (or frame planner_goal_frame).",
+    )
+    goal_cache: str | None = Field(
+        None,
+        validate_default=True,
+        description="Training: goal cache folder from 'cogrobot policy goals' (the planner's predictions on the "
+        "training episodes); needed by goal_source 'planner' and by goal_flow.",
+    )
+    real_goal_fraction: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="With goal_source 'planner': fraction of training samples that get the real frame t+n instead "
+        "(drawn per sample and epoch).",
+    )
+    planner_goal_frame: int | None = Field(
+        None,
+        description="With goal_source 'planner': always this frame index of the latest plan (negative counts from "
+        "the end; as 'cogrobot eval --goal-frame'); null = the frame closest to t+n.",
+    )
+    goal_augment: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="Training: strength of random goal-image augmentation (shift up to 8%, Gaussian blur up to "
+        "sigma 1.5 px, brightness/contrast/saturation +-20%, pixel noise up to std 0.05, all at strength 1); "
+        "0 = none.",
+    )
+
+    @field_validator("goal_cache")
+    @classmethod
+    def _cache_when_needed(cls, v: str | None, info: ValidationInfo) -> str | None:
+        source, flow = info.data.get("goal_source"), info.data.get("goal_flow")
+        if v is None and (source == "planner" or flow not in (None, "none")):
+            need = "goal_source 'planner'" if source == "planner" else f"goal_flow '{flow}'"
+            raise ValueError(f"{need} needs goal_cache (a folder from 'cogrobot policy goals')")
+        return v
 
 
 #: Small network for tests and contract tests (16x16 frames, two-level U-Net, 2 DDIM steps).
@@ -157,12 +220,17 @@ class GoalDiffusionPolicy(GoalPolicy):
             raise ImportError("the diffusion policies need diffusers: pip install 'diffusers>=0.30'") from exc
         cfg = self.config
         self.obs_encoder = ResNet18Encoder(cfg.encoder_norm, cfg.obs_encoder_weights, "obs_encoder_weights")
+        flow = getattr(cfg, "goal_flow", "none") if self.with_goal else "none"
         self.goal_encoder = (
-            ResNet18Encoder(cfg.encoder_norm, cfg.goal_encoder_weights, "goal_encoder_weights")
+            ResNet18Encoder(
+                cfg.encoder_norm, cfg.goal_encoder_weights, "goal_encoder_weights", 6 if flow == "channels" else 3
+            )
             if self.with_goal
             else None
         )
-        self.cond_dim = cfg.n_obs_steps * (FEATURE_DIM + state_dim) + (FEATURE_DIM if self.with_goal else 0)
+        self.flow_encoder = ResNet18Encoder(cfg.encoder_norm) if flow == "encoder" else None
+        goal_feats = (FEATURE_DIM if self.with_goal else 0) + (FEATURE_DIM if self.flow_encoder is not None else 0)
+        self.cond_dim = cfg.n_obs_steps * (FEATURE_DIM + state_dim) + goal_feats
         self.denoiser = TemporalUnet1d(
             action_dim, self.cond_dim, tuple(cfg.down_dims), cfg.step_embed_dim, cfg.kernel_size, cfg.groups
         )
@@ -181,6 +249,10 @@ class GoalDiffusionPolicy(GoalPolicy):
     @property
     def uses_goal(self) -> bool:
         return self.with_goal
+
+    @property
+    def uses_goal_flow(self) -> bool:
+        return self.with_goal and self.config.goal_flow != "none"
 
     @property
     def obs_steps(self) -> int:
@@ -202,14 +274,21 @@ class GoalDiffusionPolicy(GoalPolicy):
         self.state_norm.fit(stats["state_min"], stats["state_max"])
 
     # ------------------------------------------------------------------ conditioning
-    def _frames(self, images: torch.Tensor, augment: bool = False, generator=None) -> torch.Tensor:
-        """(N, 3, H, W) -> (N, 3, C, C): resized to S = image_size if needed, then cropped to C = crop_ratio * S.
-
-        The crop is random per frame with ``augment`` (the training loss), else central (inference).
-        """
+    def _resized(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, K, H, W) -> (N, K, S, S), S = image_size (bilinear with antialiasing when it is not already S)."""
         s = self.config.image_size
         if images.shape[-2:] != (s, s):
             images = F.interpolate(images, size=(s, s), mode="bilinear", antialias=True, align_corners=False)
+        return images
+
+    def _frames(self, images: torch.Tensor, augment: bool = False, generator=None) -> torch.Tensor:
+        """(N, K, H, W) -> (N, K, C, C): resized to S = image_size if needed, then cropped to C = crop_ratio * S.
+
+        The crop is random per frame with ``augment`` (the training loss), else central (inference); the
+        K channels of a frame (a goal with its flow frame stacked beside it) share one crop.
+        """
+        s = self.config.image_size
+        images = self._resized(images)
         c = max(1, round(self.config.crop_ratio * s))
         if c == s:
             return images
@@ -227,12 +306,14 @@ class GoalDiffusionPolicy(GoalPolicy):
         state: torch.Tensor,
         goal: torch.Tensor | None,
         *,
+        goal_flow: torch.Tensor | None = None,
         augment: bool = False,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """(B, To, 3, H, W), (B, To, Ds), (B, 3, H, W) | None -> condition vector c (B, Dc).
+        """(B, To, 3, H, W), (B, To, Ds), (B, 3, H, W) | None [, goal_flow (B, 3, H, W)] -> c (B, Dc).
 
-        ``augment`` crops the frames at random places (training); otherwise in the centre.
+        ``augment`` crops the frames at random places (training); otherwise in the centre. ``goal_flow``
+        (the predicted flow-video frame at the goal's index) is read when ``uses_goal_flow``.
         """
         to = self.config.n_obs_steps
         if images.ndim != 5 or images.shape[1] != to or images.shape[2] != 3:
@@ -247,7 +328,15 @@ class GoalDiffusionPolicy(GoalPolicy):
                 raise ValueError(f"policy '{self.name}' needs a goal image (B, 3, H, W), got None")
             if goal.ndim != 4 or goal.shape[0] != b or goal.shape[1] != 3:
                 raise ValueError(f"goal must be ({b}, 3, H, W), got {tuple(goal.shape)}")
+            mode = self.config.goal_flow
+            if mode != "none" and (goal_flow is None or goal_flow.shape[:2] != (b, 3) or goal_flow.ndim != 4):
+                got = None if goal_flow is None else tuple(goal_flow.shape)
+                raise ValueError(f"policy '{self.name}' (goal_flow '{mode}') needs goal_flow ({b}, 3, H, W), got {got}")
+            if mode == "channels":  # the flow frame as 3 more channels of the goal: (B, 6, S, S), one crop for both
+                goal = torch.cat([self._resized(goal), self._resized(goal_flow)], dim=1)
             parts.append(self.goal_encoder(self._frames(goal, augment, generator)))  # + (B, 512)
+            if mode == "encoder":
+                parts.append(self.flow_encoder(self._frames(goal_flow, augment, generator)))  # + (B, 512)
         return torch.cat(parts, dim=-1)
 
     # ------------------------------------------------------------------ training
@@ -258,7 +347,10 @@ class GoalDiffusionPolicy(GoalPolicy):
                 f"actions must be (B, {self.config.horizon}, {self.action_dim}), got {tuple(actions.shape)}"
             )
         goal = batch.goal if self.with_goal else None
-        cond = self.condition(batch.images, batch.state, goal, augment=self.training, generator=generator)
+        flow = batch.goal_flow if self.uses_goal_flow else None
+        cond = self.condition(
+            batch.images, batch.state, goal, goal_flow=flow, augment=self.training, generator=generator
+        )
         clean = self.action_norm.normalize(actions)  # (B, Ta, Da) in [-1, 1]
         rng_device = clean.device if generator is None else generator.device  # a CPU generator may drive CUDA data
         noise = torch.randn(clean.shape, generator=generator, device=rng_device, dtype=clean.dtype).to(clean.device)
@@ -277,10 +369,15 @@ class GoalDiffusionPolicy(GoalPolicy):
         state: torch.Tensor,
         goal: torch.Tensor | None = None,
         *,
+        goal_flow: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """(B, To, 3, H, W), (B, To, Ds), goal -> (B, Ta, Da); raises :class:`NonFiniteActionError` on NaN/inf."""
-        cond = self.condition(images, state, goal if self.with_goal else None)
+        """(B, To, 3, H, W), (B, To, Ds), goal [, goal_flow] -> (B, Ta, Da); raises NonFiniteActionError on NaN/inf."""
+        if not self.uses_goal_flow:
+            goal_flow = None
+        if not self.with_goal:
+            goal = None
+        cond = self.condition(images, state, goal, goal_flow=goal_flow)
         b = cond.shape[0]
         x = torch.randn(
             (b, self.config.horizon, self.action_dim),

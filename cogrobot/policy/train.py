@@ -1,20 +1,27 @@
 """``cogrobot train policy``: the run's GoalPolicy on demonstration episodes, through the generic Trainer.
 
 It reads every episode file under ``episodes`` (HDF5, ALOHA layout, e.g. from ``cogrobot sim demos``)
-with the run's ``data.camera``, builds the policy with the episodes' action and joint sizes, fits its
-action/state normalisers on all of them (saved as buffers with the weights), and trains with the
-run's ``train:`` settings (``train.per_task.policy`` overrides them for this task) into
-``<run_dir>/train/policy/``: log.jsonl, TensorBoard, resumable checkpoints, ``model/`` (EMA weights
-+ config.json, loadable by :func:`cogrobot.checkpoint.load`), ``run.yaml``, ``data.json`` and
-``open_loop.json`` (:func:`open_loop_error` of the final weights).
-Under ``torchrun`` every rank calls it; rank 0 writes.
+with the run's ``data.camera`` and builds the policy with the episodes' action and joint sizes. The
+policy's ``val_fraction`` of the episodes is held out (:func:`split`: ``cogrobot.data.clips.split_episodes``
+on the episode names with ``data.seed``, the split ``cogrobot data prepare`` makes); the action/state
+normalisers are fitted on the others (saved as buffers with the weights). With held-out episodes and
+``train.eval_every``, the Trainer scores the open-loop action error (:func:`open_loop_error`) on
+``train.eval_clips`` fixed held-out samples every ``eval_every`` steps (val.jsonl; the best weights
+become the model; ``train.patience`` stops a training that no longer improves). Goals come from the
+policy's goal source (:class:`cogrobot.policy.data.GoalSource`: real frames, a goal cache, augmentation).
+It trains with the run's ``train:`` settings (``train.per_task.policy`` overrides them for this task)
+into ``<run_dir>/train/policy/``: log.jsonl, TensorBoard, resumable checkpoints, ``model/`` (EMA
+weights + config.json, loadable by :func:`cogrobot.checkpoint.load`), ``run.yaml``, ``data.json``
+(episodes, held-out names, goal source) and ``open_loop.json`` (:func:`open_loop_error` of the final
+model). Under ``torchrun`` every rank calls it; rank 0 writes.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -22,6 +29,9 @@ from cogrobot.assembler import Assembler
 from cogrobot.core.errors import DataError
 from cogrobot.io import write_json
 from cogrobot.rundir import RunDir, load_policy
+
+if TYPE_CHECKING:
+    from cogrobot.policy.data import PolicyDataset
 
 TASK = "policy"
 
@@ -44,8 +54,9 @@ def open_loop_error(policy, dataset, samples: int = 32, seed: int = 0, batch: in
     for lo in range(0, len(idx), batch):
         b = collate([dataset[int(i)] for i in idx[lo : lo + batch]])
         goal = b.goal.to(device) if b.goal is not None else None
+        extra = {"goal_flow": b.goal_flow.to(device)} if b.goal_flow is not None else {}
         pred = policy.predict(
-            b.images.to(device), b.state.to(device), goal, generator=torch.Generator().manual_seed(seed)
+            b.images.to(device), b.state.to(device), goal, generator=torch.Generator().manual_seed(seed), **extra
         )
         err = (policy.action_norm.normalize(pred) - policy.action_norm.normalize(b.actions.to(device))) ** 2
         total, count = total + err.sum().item(), count + err.numel()
@@ -53,12 +64,63 @@ def open_loop_error(policy, dataset, samples: int = 32, seed: int = 0, batch: in
     return total / count
 
 
+@dataclass
+class PolicyData:
+    """The episodes of a policy training, split: what :func:`build_policy_task` trains and validates on."""
+
+    paths: list[Path]  # every episode file
+    names: list[str]  # their names (path below the folder, no suffix)
+    held_out: list[str]  # names of the held-out episodes
+    train: PolicyDataset  # the training episodes' samples (goal augmentation on)
+    val: PolicyDataset | None  # the held-out episodes' samples (no augmentation), None without any
+
+    def summary(self) -> dict[str, Any]:
+        return {"files": len(self.paths), "train_files": len(self.paths) - len(self.held_out)}
+
+
+def split(names: list[str], val_fraction: float, seed: int) -> list[str]:
+    """The held-out names: ``cogrobot.data.clips.split_episodes``, the split ``cogrobot data prepare`` makes."""
+    from cogrobot.data.clips import split_episodes
+
+    if val_fraction <= 0:
+        return []
+    return [n for n, part in split_episodes(names, val_fraction, seed).items() if part == "val"]
+
+
+def goals_record(dataset: PolicyDataset) -> dict[str, Any]:
+    """How a dataset's goals are made, for data.json (and for ``cogrobot eval`` to match its settings)."""
+    g = dataset.goals
+    record = {"source": g.kind, "augment": g.augment, "flow": g.flow, "goal_horizon": dataset.goal_horizon}
+    if g.cache is not None:
+        m = g.cache.manifest
+        record.update(
+            cache=str(g.cache.root.resolve()),
+            cache_key=g.cache.key,
+            every=g.cache.every,
+            frame_interval=g.cache.frame_interval,
+            frames=g.cache.frames,
+            planner=m["planner"].get("run"),
+            sample_steps=m["sample_steps"],
+            real_fraction=g.real_fraction,
+            goal_frame=g.fixed_frame,
+        )
+    return record
+
+
 def build_policy_task(assembler: Assembler, episodes: str | Path):
-    """A :class:`~cogrobot.train.loop.TrainTask` for the run's policy on the episode files under ``episodes``."""
+    """(:class:`~cogrobot.train.loop.TrainTask`, training dataset, episode paths) for the run's policy on the
+    episode files under ``episodes``; :func:`build_policy_training` gives the held-out part too."""
+    task, data = build_policy_training(assembler, episodes)
+    return task, data.train, data.paths
+
+
+def build_policy_training(assembler: Assembler, episodes: str | Path):
+    """(:class:`~cogrobot.train.loop.TrainTask` with its held-out validation when there is one, :class:`PolicyData`)."""
     from cogrobot.core.errors import ConfigError
     from cogrobot.data.episodes import list_episodes, read_episode
     from cogrobot.policy.data import PolicyLoaderFactory, dataset_for
-    from cogrobot.train.loop import TrainTask
+    from cogrobot.policy.goals import episode_names
+    from cogrobot.train.loop import TrainTask, Validation
 
     config = assembler.config
     paths = list_episodes(episodes)
@@ -69,11 +131,45 @@ def build_policy_task(assembler: Assembler, episodes: str | Path):
         policy = assembler.policy(first.action.shape[1], first.qpos.shape[1])
     except ConfigError as exc:  # a size mismatch is a property of this file
         raise DataError(f"{paths[0]}: {exc}") from None
-    dataset = dataset_for(policy, paths=paths, camera=config.data.camera, seed=config.seed)
+    names = episode_names(paths, episodes)
+    held_out = split(names, policy.config.val_fraction, config.data.seed)
+    out = set(held_out)
+    train_idx = [i for i, n in enumerate(names) if n not in out]
+    val_idx = [i for i, n in enumerate(names) if n in out]
+
+    def subset(idx):
+        return {"paths": [paths[i] for i in idx], "names": [names[i] for i in idx]}
+
+    camera, seed = config.data.camera, config.seed
+    dataset = dataset_for(policy, **subset(train_idx), camera=camera, seed=seed)
+    val = None
+    if val_idx:  # the same goal source without augmentation, on goals fixed at epoch 0
+        val = dataset_for(policy, **subset(val_idx), camera=camera, seed=seed, goals=dataset.goals)
+        val = val.view(augment=0.0)
     policy.set_normalizer(dataset.stats())
     tcfg = config.train.for_task(TASK)
     loader = PolicyLoaderFactory(dataset, tcfg.batch_size, seed=config.seed, num_workers=tcfg.num_workers)
-    return TrainTask(TASK, policy, policy.loss, loader, tcfg.batch_size), dataset, paths
+    validation = None
+    if val is not None:
+        validation = Validation(held_out_score(val, tcfg.eval_clips, seed), "open_loop_mse", lower_is_better=True)
+    task = TrainTask(TASK, policy, policy.loss, loader, tcfg.batch_size, validation=validation)
+    return task, PolicyData(list(paths), names, held_out, dataset, val)
+
+
+def held_out_score(val: PolicyDataset, samples: int, seed: int) -> Callable:
+    """``score(policy) -> {open_loop_mse[, open_loop_mse_real_goals]}`` on ``samples`` fixed held-out samples.
+
+    With planner goals the second value scores the same samples with the real future frames as goals.
+    """
+    real = val.view(kind="real") if val.goals.kind == "planner" else None
+
+    def score(policy) -> dict[str, float]:
+        out = {"open_loop_mse": open_loop_error(policy, val, samples=samples, seed=seed)}
+        if real is not None:
+            out["open_loop_mse_real_goals"] = open_loop_error(policy, real, samples=samples, seed=seed)
+        return out
+
+    return score
 
 
 def train_policy(
@@ -93,31 +189,47 @@ def train_policy(
     out = run.training(TASK)
     tcfg = config.train.for_task(TASK)
     check_resume(out, tcfg, resume)
-    task, dataset, paths = build_policy_task(assembler, episodes)
+    task, data = build_policy_training(assembler, episodes)
+    dataset, paths = data.train, data.paths
     trainer = Trainer(task, tcfg, out, seed=config.seed, resume=resume, init_from=init_from, log=log)
     if trainer.is_main:
         out.record(
             config,
             {
                 "episodes": str(Path(episodes).resolve()),
-                "files": len(paths),
+                **data.summary(),
                 "samples": len(dataset),
+                "val_samples": len(data.val) if data.val is not None else 0,
+                "val_fraction": task.model.config.val_fraction,
+                "split_seed": config.data.seed,
+                "held_out": data.held_out,
                 "camera": config.data.camera,
                 "goal_horizon": dataset.goal_horizon if dataset.with_goal else None,
+                "goals": goals_record(dataset) if dataset.with_goal else None,
                 "normalizer": {k: v.tolist() for k, v in dataset.stats().items()},
             },
         )
+    held = f", {len(data.held_out)} held out" if data.held_out else ""
     log(
-        f"[{TASK}] {config.policy.type}: {len(paths)} episodes, {len(dataset)} samples, "
+        f"[{TASK}] {config.policy.type}: {len(paths)} episodes{held}, {len(dataset)} samples, "
         f"{sum(p.numel() for p in task.model.parameters()) / 1e6:.1f}M parameters"
     )
+    if data.val is not None and not tcfg.eval_every:
+        log(f"[{TASK}] train.eval_every is 0: the held-out episodes are scored only at the end")
     summary = trainer.fit()
     if trainer.is_main:
-        final = load_policy(out.model, assembler.registry)  # the exported (EMA) weights, as eval will use them
+        final = load_policy(out.model, assembler.registry)  # the exported (EMA or best) weights, as eval uses them
         summary["open_loop_mse"] = open_loop_error(final, dataset, seed=config.seed)
+        record = {"open_loop_mse": summary["open_loop_mse"], "samples": 32}
         log(
             f"[{TASK}] open-loop MSE of sampled chunks (normalised, 32 training samples): "
             f"{summary['open_loop_mse']:.4f}"
         )
-        write_json(out.open_loop_file, {"open_loop_mse": summary["open_loop_mse"], "samples": 32})
+        if data.val is not None:
+            n = tcfg.eval_clips
+            held_out = held_out_score(data.val, n, config.seed)(final)
+            summary["held_out"] = held_out
+            record.update(held_out=held_out, held_out_samples=min(n, len(data.val)))
+            log(f"[{TASK}] held-out open-loop MSE ({min(n, len(data.val))} samples): {held_out['open_loop_mse']:.4f}")
+        write_json(out.open_loop_file, record)
     return summary

@@ -217,14 +217,16 @@ def check_policy(name: str, registry: Registry) -> None:
     state = torch.rand(2, to, STATE_DIM, generator=g) * 2 - 1
     goal = torch.rand(2, 3, s, s, generator=g) if pol.uses_goal else None
     actions = torch.rand(2, ta, STATE_DIM, generator=g) * 2 - 1
-    loss = pol.loss(PolicyBatch(images, state, actions, goal))
+    flow = torch.rand(2, 3, s, s, generator=g) if pol.uses_goal_flow else None  # a flow-video frame
+    loss = pol.loss(PolicyBatch(images, state, actions, goal, goal_flow=flow))
     assert loss.ndim == 0 and torch.isfinite(loss)
     loss.backward()
+    extra = {"goal_flow": flow} if flow is not None else {}
 
     def outputs(p):
         p.reset()
         with torch.no_grad():
-            return p.predict(images, state, goal, generator=torch.Generator().manual_seed(3))
+            return p.predict(images, state, goal, generator=torch.Generator().manual_seed(3), **extra)
 
     chunk = outputs(pol)
     assert chunk.shape == (2, ta, STATE_DIM) and torch.isfinite(chunk).all(), f"{name}: chunk {tuple(chunk.shape)}"
