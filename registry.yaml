@@ -454,6 +454,12 @@ plugins:
       description: 'Augmentation: the encoders see a crop of side round(ratio * image_size), at a random
         place per frame in training and in the centre at inference (Diffusion Policy''s random crop);
         1 = no crop.'
+    val_fraction:
+      type: float
+      default: 0.0
+      description: 'Training: fraction of the episode files held out (split by name with data.seed, as
+        ''cogrobot data prepare'' splits) and scored by open-loop action error every train.eval_every
+        steps; the normalisers are fitted on the rest. 0 = train on every episode.'
 - kind: policy
   name: goal-diffusion
   module: cogrobot.policy.model
@@ -531,6 +537,12 @@ plugins:
       description: 'Augmentation: the encoders see a crop of side round(ratio * image_size), at a random
         place per frame in training and in the centre at inference (Diffusion Policy''s random crop);
         1 = no crop.'
+    val_fraction:
+      type: float
+      default: 0.0
+      description: 'Training: fraction of the episode files held out (split by name with data.seed, as
+        ''cogrobot data prepare'' splits) and scored by open-loop action error every train.eval_every
+        steps; the normalisers are fitted on the rest. 0 = train on every episode.'
     goal_encoder_weights:
       type: str | None
       default: null
@@ -542,6 +554,40 @@ plugins:
       description: 'n_max: training goals are frame t+n, n ~ U{1..n_max}, of the same episode. The default
         is a 17-frame predicted clip at frame interval 2 (16 x 2 steps); a planner should pick goals this
         far ahead.'
+    goal_flow:
+      type: Literal['none', 'channels', 'encoder']
+      default: none
+      description: 'Also see the plan''s predicted flow-video frame at the goal''s index: ''channels''
+        stacks it beside the goal as 3 more input channels of the goal encoder, ''encoder'' gives it a
+        ResNet-18 of its own (512 more condition features); ''none'' = goal image only. Needs goal_cache
+        (training) and a planner with a text-to-flow model (control).'
+    goal_source:
+      type: Literal['real', 'planner']
+      default: real
+      description: 'Training goals: ''real'' = the episode''s own frame t+n; ''planner'' = a frame the
+        planner predicted on the training episode (goal_cache): of the latest plan made at or before t,
+        the frame closest to t+n (or frame planner_goal_frame).'
+    goal_cache:
+      type: str | None
+      default: null
+      description: 'Training: goal cache folder from ''cogrobot policy goals'' (the planner''s predictions
+        on the training episodes); needed by goal_source ''planner'' and by goal_flow.'
+    real_goal_fraction:
+      type: float
+      default: 0.0
+      description: 'With goal_source ''planner'': fraction of training samples that get the real frame
+        t+n instead (drawn per sample and epoch).'
+    planner_goal_frame:
+      type: int | None
+      default: null
+      description: 'With goal_source ''planner'': always this frame index of the latest plan (negative
+        counts from the end; as ''cogrobot eval --goal-frame''); null = the frame closest to t+n.'
+    goal_augment:
+      type: float
+      default: 0.0
+      description: 'Training: strength of random goal-image augmentation (shift up to 8%, Gaussian blur
+        up to sigma 1.5 px, brightness/contrast/saturation +-20%, pixel noise up to std 0.05, all at strength
+        1); 0 = none.'
 - kind: embodiment
   name: aloha
   module: cogrobot.plugins.embodiments
