@@ -110,6 +110,7 @@ class VideoModels:
     video_task: str | None
     normalizer: dict  # how the training data's flow videos were scaled: {mode, max_mag, gamma}
     config: RunConfig  # the run config the models trained with
+    sampling: Any = None  # how planners sample them: the run's config.yaml section, else the trained one
 
 
 class RunDir:
@@ -252,7 +253,14 @@ class RunDir:
         same = assembler is not None and assembler.config.text_encoder == config.text_encoder
         encoder = (assembler if same else Assembler(config, registry)).text_encoder()
         normalizer = self.training(source).trained_data()["normalizer"]
-        return VideoModels(encoder, flow, video, video_task, normalizer, config)
+        return VideoModels(encoder, flow, video, video_task, normalizer, config, self.sampling(config))
+
+    def sampling(self, trained: RunConfig):
+        """The ``sampling`` section its planners use: the run's own config.yaml (what ``cogrobot run`` was
+        given last), else ``trained``'s (a run trained stage by stage)."""
+        if self.config_file.is_file():
+            return RunConfig.model_validate(read_yaml(self.config_file, "run config")).sampling
+        return trained.sampling
 
     def load_policy(self, registry, device: str = "cpu"):
         """The trained policy of this run (or of the model folder this points at), in eval mode."""

@@ -79,3 +79,22 @@ def test_encode_into_rows_from_int16_matches_float_encoding():
     np.testing.assert_array_equal(out, flow_to_video(q / 32, MAX))
     with pytest.raises(ValueError, match="C-contiguous"):
         encode_flow_video(q, MAX, 0.5, out=np.zeros((8, 8, 4, 3), np.uint8).transpose(2, 0, 1, 3))
+
+
+def test_keep_static_copies_the_first_frame_where_the_flow_is_still():
+    from cogrobot.data.flowviz import flow_to_video, keep_static
+
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)
+    flow = np.zeros((2, 16, 16, 2), np.float32)
+    flow[0, 4:8, 4:8] = (3.0, 0.0)  # a 4x4 patch moves 3 px in frame 1; frame 2 is still
+    flow[1, 0:2, 0:2] = (0.2, 0.0)  # below the threshold
+    video = flow_to_video(flow, max_mag=6.0)
+    out = keep_static(frames, video, threshold=1.0, max_mag=6.0, gamma=0.5, dilate=1)
+    moving = np.zeros((16, 16), bool)
+    moving[3:9, 3:9] = True  # the patch, dilated by one pixel
+    assert (out[1][moving] == frames[1][moving]).all() and (out[1][~moving] == frames[0][~moving]).all()
+    assert (out[2] == frames[0]).all() and (out[0] == frames[0]).all()
+    assert (keep_static(frames, video, 0.0, 6.0, 0.5) == frames).all()  # off: the frames as they are
+    small = keep_static(frames, video[:, ::2, ::2], threshold=1.0, max_mag=6.0, gamma=0.5, dilate=0)  # 8x8 flow
+    assert (small[1][4:8, 4:8] == frames[1][4:8, 4:8]).all() and (small[2] == frames[0]).all()

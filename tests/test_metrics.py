@@ -135,8 +135,9 @@ def test_unavailable_metrics_are_notices_not_numbers(tmp_path):
     (tmp_path / "run").mkdir()
     path = write_metrics(r, tmp_path / "run" / "metrics.json", tmp_path / "run" / "metrics.md")
     md = (tmp_path / "run" / "metrics.md").read_text()
-    assert path.name == "metrics.json" and md.count("| unavailable |") == 4 and "t-interval" in md
-    assert md.count("| n/a |") == 3  # the ground-truth-flow and autoencoder diagnostics do not apply here
+    # lpips, fvd, epe, epe_zero_flow and the paired EPE difference (no flow: nothing to pair)
+    assert path.name == "metrics.json" and md.count("| unavailable |") == 5 and "t-interval" in md
+    assert md.count("| n/a |") == 4  # the ground-truth-flow, autoencoder and compositing diagnostics do not apply
     assert markdown_table(r) == md
 
 
@@ -148,3 +149,24 @@ def test_frechet_eigen_method_matches_scipy_sqrtm():
     (m1, s1), (m2, s2) = M.gaussian_stats(a), M.gaussian_stats(b)
     want = ((m1 - m2) ** 2).sum() + np.trace(s1 + s2 - 2 * linalg.sqrtm(s1 @ s2).real)
     assert M.frechet_distance(m1, s1, m2, s2) == pytest.approx(want, rel=1e-8)
+
+
+def test_paired_differences_and_generated_frames():
+    """psnr_minus_still / epe_minus_zero_flow are per-clip differences with their own interval; the generator's
+    frames before compositing are scored beside the composited ones."""
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(3, 4, 3, 16, 16, generator=g)
+    pred = (target + 0.05 * torch.randn(target.shape, generator=g)).clamp(0, 1)
+    raw = (target + 0.2 * torch.randn(target.shape, generator=g)).clamp(0, 1)
+    flow_gt = torch.randn(3, 3, 16, 16, 2, generator=g)
+    flow_pred = flow_gt + 0.1 * torch.randn(flow_gt.shape, generator=g)
+    ev = VideoEvaluator()
+    ev.update(pred, target, flow_pred, flow_gt, generated=raw)
+    r = ev.result()
+    m, clips = r["metrics"], r["clips"]
+    want = [c["psnr"] - c["psnr_still"] for c in clips]
+    assert m["psnr_minus_still"]["mean"] == pytest.approx(sum(want) / 3, abs=1e-4)
+    assert m["psnr_minus_still"]["n"] == 3 and m["psnr_minus_still"]["ci_low"] < m["psnr_minus_still"]["mean"]
+    assert m["epe_minus_zero_flow"]["mean"] < 0  # a near-perfect flow beats predicting none
+    assert m["epe_minus_zero_flow"]["mean"] == pytest.approx(m["epe"]["mean"] - m["epe_zero_flow"]["mean"], abs=1e-5)
+    assert m["psnr_generated"]["mean"] < m["psnr"]["mean"]  # the noisier raw frames score lower

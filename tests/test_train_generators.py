@@ -244,3 +244,23 @@ def test_eval_video_scores_a_run_trained_stage_by_stage(tmp_path, run, tiny_data
     (empty / "train" / "autoencoder").mkdir(parents=True)
     bad = CliRunner().invoke(main, ["eval-video", "--run", str(empty)])
     assert bad.exit_code == 2 and "no video model" in bad.output and len(bad.output.strip().splitlines()) == 1
+
+
+def test_flow_guided_compositing_in_the_planner(run, tiny_data):
+    """sampling.static_px: where the predicted flow stays below it, the plan shows the observation itself."""
+    from cogrobot.config.evaluation import SamplingConfig
+    from cogrobot.control.planner import planner_of
+
+    models = RunDir(run).load_video_models(get_registry())
+    frame = open_split(tiny_data, "val")["first_frame"][0]
+    plain = planner_of(models, sampling=SamplingConfig(steps=2))
+    plain.reset(0, None)
+    raw = plain.plan(frame, "task 0", 0)
+    assert raw.generated is None
+    everywhere = planner_of(models, sampling=SamplingConfig(steps=2, static_px=1e6))  # nothing moves that far
+    everywhere.reset(0, None)
+    still = everywhere.plan(frame, "task 0", 0)
+    assert (still.generated == raw.frames).all() and (still.flow_video == raw.flow_video).all()  # same noise
+    assert (still.frames == frame[None]).all()  # every frame the observed one
+    sft = RunDir(run).load_video_models(get_registry(), video_model="sft")
+    assert planner_of(sft, sampling=SamplingConfig(static_px=1.0)).static_px == 0.0  # no flow: plans as it is

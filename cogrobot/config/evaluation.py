@@ -47,6 +47,19 @@ class SamplingConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     clips: int = Field(8, ge=1, description="Validation clips to generate and score (evenly spaced over the split).")
     steps: int = Field(10, ge=1, description="DDIM steps per generated video.")
+    flow_steps: int | None = Field(
+        None, ge=1, description="DDIM steps of text-to-flow (null = steps); the video generator takes steps."
+    )
+    static_px: float = Field(
+        0.0,
+        ge=0,
+        description=(
+            "Flow-guided compositing: in each planned frame, pixels whose predicted flow moves less than this "
+            "many pixels (the moving region dilated by 1 px) show the observed first frame instead of the "
+            "generated one; 0 = the generator's frames as they are. Needs text-to-flow (no effect on SFT). "
+            "Planners of this run (scoring, cogrobot eval, policy goals) use it."
+        ),
+    )
     report_samples: int = Field(4, ge=0, description="Validation clips shown as animations in report.html.")
 
 

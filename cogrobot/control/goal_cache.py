@@ -43,7 +43,8 @@ def plan_seed(seed: int, name: str, step: int) -> int:
 
 
 def planner_record(run: str | Path, models, planner) -> dict[str, Any]:
-    """What identifies a video run's planner: its model files' digests, text encoder, interval, frames, size."""
+    """What identifies a video run's planner: its model files' digests, text encoder, interval, frames, size,
+    text-to-flow's DDIM steps and flow-guided compositing."""
     from cogrobot.data.hashing import hash_files
     from cogrobot.rundir import RunDir
 
@@ -62,6 +63,8 @@ def planner_record(run: str | Path, models, planner) -> dict[str, Any]:
         "frames": int(frames),
         "size": [int(h), int(w)],
         "flow": bool(planner.predicts_flow),
+        "flow_steps": int(getattr(planner, "flow_steps", 0)),
+        "static_px": float(getattr(planner, "static_px", 0.0)),
     }
 
 

@@ -24,6 +24,7 @@ from cogrobot.core import Simulator, TextEncoder, VideoGenerator
 from cogrobot.core.errors import ConfigError
 from cogrobot.data.clips import resize_frames
 from cogrobot.data.dataset import to_uint8, to_unit
+from cogrobot.data.flowviz import keep_static
 from cogrobot.rundir import RunDir, VideoModels
 
 
@@ -32,6 +33,7 @@ class Plan:
     frames: np.ndarray  # (F, H, W, 3) uint8 predicted RGB clip
     flow_video: np.ndarray | None = None  # (F, H, W, 3) uint8 predicted flow video, if the planner makes one
     seconds: dict[str, float] = field(default_factory=dict)  # time per part: "flow", "video"
+    generated: np.ndarray | None = None  # the video generator's own frames when ``frames`` were composited
 
     def goal(self, index: int) -> np.ndarray:
         """The goal frame: ``frames[index]`` (negative counts from the end)."""
@@ -57,19 +59,29 @@ class Planner(ABC):
         """(H, W, 3) uint8 current frame at control step ``step`` -> a predicted clip."""
 
 
+def _resized(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 -> (h, w, 3) uint8, cropped and resized as the training clips were."""
+    h, w = size
+    if frame.shape[:2] == (h, w):
+        return frame
+    if h == w:
+        return resize_frames(frame[None], h)[0]
+    return cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+
+
 def _to_model(frame: np.ndarray, size: tuple[int, int], device) -> torch.Tensor:
     """(H, W, 3) uint8 -> (1, 3, h, w) float in [-1, 1], cropped and resized as the training clips were."""
-    h, w = size
-    if frame.shape[:2] != (h, w):
-        if h == w:
-            frame = resize_frames(frame[None], h)[0]
-        else:
-            frame = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
-    return torch.from_numpy(frame).permute(2, 0, 1)[None].float().div(127.5).sub(1).to(device)
+    return torch.from_numpy(_resized(frame, size)).permute(2, 0, 1)[None].float().div(127.5).sub(1).to(device)
 
 
 class VideoPlanner(Planner):
-    """text-to-flow -> flow-to-video, or one SFT generator when ``flow_generator`` is None."""
+    """text-to-flow -> flow-to-video, or one SFT generator when ``flow_generator`` is None.
+
+    ``steps``: DDIM steps of the video generator, ``flow_steps`` of text-to-flow (None: ``steps``).
+    ``static_px`` > 0: flow-guided compositing (:func:`~cogrobot.data.flowviz.keep_static`): where the
+    predicted flow moves less than ``static_px`` pixels the plan shows the observed frame, elsewhere the
+    generated one; needs the flow model and ``normalizer`` ({max_mag, gamma} of its training data).
+    """
 
     def __init__(
         self,
@@ -78,14 +90,21 @@ class VideoPlanner(Planner):
         flow_generator: VideoGenerator | None = None,
         *,
         steps: int = 10,
+        flow_steps: int | None = None,
+        static_px: float = 0.0,
+        normalizer: dict | None = None,
         device: str = "cpu",
     ):
         if video_generator.uses_flow and flow_generator is None:
             raise ValueError("the video generator is conditioned on flow: give the text-to-flow generator too")
+        if static_px > 0 and (flow_generator is None or normalizer is None):
+            raise ValueError("flow-guided compositing (static_px > 0) needs the text-to-flow model and its normalizer")
         self.text_encoder, self.video, self.flow = text_encoder, video_generator.eval(), flow_generator
         if self.flow is not None:
             self.flow.eval()
         self.steps, self.device = steps, device
+        self.flow_steps = steps if flow_steps is None else flow_steps
+        self.static_px, self.normalizer = float(static_px), normalizer
         self.generator = torch.Generator(device="cpu")
         self.predicts_flow = self.flow is not None
 
@@ -103,13 +122,26 @@ class VideoPlanner(Planner):
         if self.flow is not None:
             t0 = time.perf_counter()
             fx = x if self.flow.video_shape[1:] == (h, w) else _to_model(frame, self.flow.video_shape[1:], self.device)
-            flow_video = self.flow.sample(fx, text, mask, None, steps=self.steps, generator=self.generator)
+            flow_video = self.flow.sample(fx, text, mask, None, steps=self.flow_steps, generator=self.generator)
             seconds["flow"] = time.perf_counter() - t0
             cond = flow_video if self.video.uses_flow else None
         t0 = time.perf_counter()
         video = self.video.sample(x, text, mask, cond, steps=self.steps, generator=self.generator)
         seconds["video"] = time.perf_counter() - t0
-        return Plan(to_uint8(video), to_uint8(flow_video) if flow_video is not None else None, seconds)
+        frames, flow = to_uint8(video), to_uint8(flow_video) if flow_video is not None else None
+        if self.static_px <= 0:
+            return Plan(frames, flow, seconds)
+        return Plan(self.composite(frames, frame, flow), flow, seconds, generated=frames)
+
+    def composite(self, frames: np.ndarray, frame: np.ndarray, flow_video: np.ndarray) -> np.ndarray:
+        """``frames`` with the observed ``frame`` wherever ``flow_video`` moves less than ``static_px``
+        (:func:`~cogrobot.data.flowviz.keep_static`); frame 0 becomes the observation itself."""
+        shown = frames.copy()
+        if self.static_px <= 0:
+            return shown
+        shown[0] = _resized(frame, shown.shape[1:3])  # the observation itself, not its decoding
+        n = self.normalizer
+        return keep_static(shown, flow_video, self.static_px, float(n["max_mag"]), float(n["gamma"]))
 
     @torch.no_grad()
     def video_from_flow(self, frame: np.ndarray, instruction: str, flow_video: np.ndarray) -> np.ndarray:
@@ -168,11 +200,35 @@ def load_planner(
 
 
 def video_planner(run, registry, *, steps: int = 10, device: str = "cpu") -> tuple[VideoPlanner, VideoModels]:
-    """The :class:`VideoPlanner` of video run directory ``run`` and the models it was made of."""
+    """The :class:`VideoPlanner` of video run directory ``run`` and the models it was made of.
+
+    ``steps`` DDIM steps for the video generator; text-to-flow's steps and flow-guided compositing
+    come from the run's ``sampling`` section (see :func:`planner_of`, :meth:`RunDir.sampling`).
+    """
     models = RunDir(run).load_video_models(registry, device=device)
     if models.video is None:
         raise ConfigError(f"{run}: no trained video model (flow-to-video or sft) to plan with")
-    return VideoPlanner(models.text_encoder, models.video, models.flow, steps=steps, device=device), models
+    return planner_of(models, steps=steps, device=device), models
+
+
+def planner_of(models: VideoModels, *, steps: int | None = None, device: str = "cpu", sampling=None) -> VideoPlanner:
+    """The :class:`VideoPlanner` of loaded ``models``, sampled as ``sampling`` (default: ``models.sampling``).
+
+    ``steps`` overrides ``sampling.steps``. Compositing (``sampling.static_px``) applies to flow-guided
+    runs only: an SFT run has no flow to composite with and plans as it is.
+    """
+    sampling = models.sampling if sampling is None else sampling
+    flow_guided = models.flow is not None and models.video is not None and models.video.uses_flow
+    return VideoPlanner(
+        models.text_encoder,
+        models.video,
+        models.flow,
+        steps=sampling.steps if steps is None else steps,
+        flow_steps=sampling.flow_steps,
+        static_px=sampling.static_px if flow_guided else 0.0,
+        normalizer=models.normalizer,
+        device=device,
+    )
 
 
 def predicts_flow(spec: str | None) -> bool:

@@ -51,7 +51,7 @@ def predict(
     device: str = "cpu",
 ) -> dict[str, Any]:
     """Plan from ``frame`` (H, W, 3) uint8 and ``text``; write the files listed in the module docstring."""
-    from cogrobot.control.planner import VideoPlanner
+    from cogrobot.control.planner import VideoPlanner, planner_of
     from cogrobot.data.store import FlowNormalizer
 
     parts = RunDir(run_dir).load_video_models(registry, video_model, device)
@@ -61,9 +61,10 @@ def predict(
     flow_gen, video_gen = parts.flow, parts.video
     main = video_gen if video_gen is not None else flow_gen
     n_steps = steps or main.config.sample_steps
-    planner = VideoPlanner(
-        parts.text_encoder, main, flow_gen if main is not flow_gen else None, steps=n_steps, device=device
-    )
+    if video_gen is not None:  # planned as the run's sampling section says (text-to-flow steps, compositing)
+        planner = planner_of(parts, steps=n_steps, device=device)
+    else:
+        planner = VideoPlanner(parts.text_encoder, flow_gen, None, steps=n_steps, device=device)
     planner.generator.manual_seed(int(seed))
     t0 = time.perf_counter()
     plan = planner.plan(frame, text, 0)

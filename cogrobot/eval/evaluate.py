@@ -32,7 +32,7 @@ from cogrobot.eval.stats import CI_METHOD, summarize
 from cogrobot.eval.weights import Unavailable
 from cogrobot.io import write_json, write_text
 
-METRICS_VERSION = 1
+METRICS_VERSION = 2  # 2: psnr_generated and the paired differences
 #: name -> (label, unit, "higher"/"lower" is better), in table order.
 METRIC_INFO = {
     "psnr": ("PSNR", "dB", "higher"),
@@ -46,9 +46,14 @@ METRIC_INFO = {
     "psnr_autoencoder": ("PSNR, autoencoder reconstruction (ceiling)", "dB", "higher"),
     "psnr_gt_flow": ("PSNR, video from ground-truth flow", "dB", "higher"),
     "ssim_gt_flow": ("SSIM, video from ground-truth flow", "", "higher"),
+    "psnr_generated": ("PSNR, generator's frames before flow-guided compositing", "dB", "higher"),
+    "psnr_minus_still": ("PSNR minus still-frame PSNR, paired per clip", "dB", "higher"),
+    "epe_minus_zero_flow": ("Flow EPE minus zero-flow EPE, paired per clip", "px", "lower"),
 }
+#: Paired per-clip differences: name -> (metric, baseline); the interval is the difference's own.
+PAIRED = {"psnr_minus_still": ("psnr", "psnr_still"), "epe_minus_zero_flow": ("epe", "epe_zero_flow")}
 #: Diagnostics that only some runs have (a flow-to-video model, an autoencoder): "n/a" where absent.
-NOT_APPLICABLE_WHEN_ABSENT = ("psnr_autoencoder", "psnr_gt_flow", "ssim_gt_flow")
+NOT_APPLICABLE_WHEN_ABSENT = ("psnr_autoencoder", "psnr_gt_flow", "ssim_gt_flow", "psnr_generated")
 PER_CLIP = (
     "psnr",
     "ssim",
@@ -60,6 +65,7 @@ PER_CLIP = (
     "psnr_autoencoder",
     "psnr_gt_flow",
     "ssim_gt_flow",
+    "psnr_generated",
 )
 
 
@@ -91,6 +97,7 @@ class VideoEvaluator:
         ids: list[str] | None = None,
         pred_from_gt_flow=None,
         reconstruction=None,
+        generated=None,
     ) -> None:
         """Add a batch: videos (B,F,3,H,W) uint8 or float [0,1]; flows (B,F',H,W,2) in pixels, f_{0->i}.
 
@@ -98,7 +105,8 @@ class VideoEvaluator:
         ``pred_from_gt_flow``: the flow-to-video model's clips sampled from the ground-truth flow
         instead of the generated one (the upper bound a perfect text-to-flow model would give).
         ``reconstruction``: the target passed through the generator's autoencoder (the ceiling of any
-        generator that decodes with it).
+        generator that decodes with it). ``generated``: the generator's own frames when ``pred`` is
+        their flow-guided composite (see ``cogrobot.control.planner.VideoPlanner.composite``).
         """
         pred, target = M.as_video(pred, "pred"), M.as_video(target, "target")
         first = self.config.score_first_frame
@@ -118,6 +126,11 @@ class VideoEvaluator:
         else:
             rec = M.scored_frames(M.as_video(reconstruction, "reconstruction"), first)
             self.values["psnr_autoencoder"].extend(M.psnr_per_clip(rec, t).tolist())
+        if generated is None:
+            self.values["psnr_generated"].extend([None] * b)
+        else:
+            g = M.scored_frames(M.as_video(generated, "generated"), first)
+            self.values["psnr_generated"].extend(M.psnr_per_clip(g, t).tolist())
         if pred_from_gt_flow is None:
             self.values["psnr_gt_flow"].extend([None] * b)
             self.values["ssim_gt_flow"].extend([None] * b)
@@ -175,6 +188,8 @@ class VideoEvaluator:
                     reason = "not a flow-guided run (no flow-to-video model)"
                 elif name == "psnr_autoencoder":
                     reason = "no autoencoder reconstruction given"
+                elif name == "psnr_generated":
+                    reason = "no flow-guided compositing (sampling.static_px = 0, or no flow)"
                 else:
                     reason = "no ground-truth flow given" if name == "epe_zero_flow" else self.flow_missing
                 partial = not all(v is None for v in vals)
@@ -185,6 +200,12 @@ class VideoEvaluator:
                     out[name]["applicable"] = False  # e.g. ground-truth-flow scores of an SFT run: n/a, not missing
             else:
                 out[name] = {"available": True, **summarize(vals)}
+        for name, (metric, base) in PAIRED.items():
+            if out[metric]["available"] and out[base]["available"]:
+                diff = [a - c for a, c in zip(self.values[metric], self.values[base])]
+                out[name] = {"available": True, **summarize(diff)}
+            else:
+                out[name] = {"available": False, "reason": out[metric].get("reason") or out[base].get("reason")}
         out["fvd"] = self._fvd()
         for name, entry in out.items():
             label, unit, better = METRIC_INFO[name]

@@ -129,7 +129,7 @@ def _metrics_html(metrics: dict[str, Any] | None) -> str:
     clip_head = "<tr><th>clip</th>" + "".join(f"<th>{k}</th>" for k in PER_CLIP) + "</tr>"
     clip_rows = "".join(
         f"<tr><td>{html.escape(str(c['id']))}</td>"
-        + "".join(f"<td>{'—' if c[k] is None else f'{c[k]:.4g}'}</td>" for k in PER_CLIP)
+        + "".join(f"<td>{'—' if c.get(k) is None else f'{c[k]:.4g}'}</td>" for k in PER_CLIP)
         + "</tr>"
         for c in metrics["clips"]
     )

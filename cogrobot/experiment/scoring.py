@@ -32,18 +32,22 @@ def score_video_run(
     *,
     clips: int,
     seed: int,
-    steps: int,
+    steps: int | None = None,
+    sampling=None,
     eval_config=None,
     keep_samples: int = 0,
     assembler=None,
 ) -> tuple[dict, dict, str]:
     """Generate ``clips`` evenly spaced validation clips of ``data_dir`` with ``run``'s models; score them.
 
-    Clip i is planned with noise seed ``seed + i``. Returns the metrics dict, the first
-    ``keep_samples`` clips' arrays (ids, text, gt, gt_flow, gen_flow, pred) and the video task.
+    Clip i is planned with noise seed ``seed + i``, sampled as ``sampling`` (a SamplingConfig; default the
+    run's, see :meth:`RunDir.sampling`) with ``steps`` DDIM steps if given. With flow-guided compositing
+    (``sampling.static_px``) the scored clip is the composited plan, the generator's own frames are scored
+    beside it, and the ground-truth-flow clip is composited with the ground-truth flow. Returns the metrics
+    dict, the first ``keep_samples`` clips' arrays (ids, text, gt, gt_flow, gen_flow, pred) and the video task.
     ``assembler``: the running run's, whose text encoder is reused (see ``RunDir.load_video_models``).
     """
-    from cogrobot.control.planner import VideoPlanner
+    from cogrobot.control.planner import planner_of
     from cogrobot.eval.evaluate import VideoEvaluator
 
     val = PreparedDataset(data_dir, "val")
@@ -52,7 +56,7 @@ def score_video_run(
     models = run.load_video_models(registry, assembler=assembler)
     if models.video is None:
         raise ConfigError(f"{run.root}: no video model (train/flow-to-video or train/sft) to score")
-    planner = VideoPlanner(models.text_encoder, models.video, models.flow, steps=steps)
+    planner = planner_of(models, steps=steps, sampling=sampling)
     norm = load_normalizer(data_dir)
     evaluator = VideoEvaluator(eval_config)
     keep = {k: [] for k in ("ids", "text", "gt", "gt_flow", "gen_flow", "pred")}
@@ -68,13 +72,22 @@ def score_video_run(
         chw = lambda v: np.moveaxis(v, -1, -3)[None]  # noqa: E731  (F, H, W, 3) -> (1, F, 3, H, W)
         oracle = None
         if models.video.uses_flow:  # the same clip from the ground-truth flow: what perfect flow would give
-            oracle = chw(planner.video_from_flow(gt[0], item["instruction"], gt_flow))
+            from_gt = planner.video_from_flow(gt[0], item["instruction"], gt_flow)
+            oracle = chw(planner.composite(from_gt, gt[0], gt_flow))
         recon = None
         if isinstance(models.video, LatentVideoGenerator):
             with torch.no_grad():
                 recon = chw(to_uint8(models.video.decode(models.video.encode(item["video"][None]))))
+        generated = chw(plan.generated) if plan.generated is not None else None
         evaluator.update(
-            chw(plan.frames), chw(gt), flow_pred, flow_gt, [cid], pred_from_gt_flow=oracle, reconstruction=recon
+            chw(plan.frames),
+            chw(gt),
+            flow_pred,
+            flow_gt,
+            [cid],
+            pred_from_gt_flow=oracle,
+            reconstruction=recon,
+            generated=generated,
         )
         if n < keep_samples:
             for k, v in zip(keep, (cid, item["instruction"], gt, gt_flow, plan.flow_video, plan.frames)):

@@ -171,7 +171,7 @@ def stage_evaluate(ctx: RunContext, out: Path) -> dict:
         assembler=ctx.assembler,
         clips=s.clips,
         seed=ctx.config.seed,
-        steps=s.steps,
+        sampling=s,
         eval_config=ctx.config.eval,
         keep_samples=s.report_samples,
     )
