@@ -2,13 +2,14 @@
 
 Sections (``--only`` picks some; all by default):
 - ``steps``: control steps/s of aloha transfer-cube and robosuite two-arm-lift holding the arms
-  still, physics only (``render: false``, the baseline) and with the camera at ``--size``; the
-  figure is rendered/physics time per step. Measured in this tree and, with ``--baseline REV``
-  (default: the commit before the render work), in that commit checked out with ``git worktree``,
-  each in its own process, alternating round by round so both see the same load.
-- ``render``: where a robosuite frame's time goes: the render call at 16/64/256 px, the same
-  without MuJoCo's floor-reflection pass (a diagnostic: it changes the image), triangles drawn,
-  and the physics step beside it.
+  still, physics only (``render: false``, the baseline) and with the camera at ``--size``, for
+  robosuite in each ``render_quality`` the tree has (``full``, ``fast``); the figure is
+  rendered/physics time per step. Measured in this tree and, with ``--baseline REV`` (default: the
+  commit before the render work), in that commit checked out with ``git worktree``, each in its
+  own process, alternating round by round so both see the same load.
+- ``render``: where a robosuite frame's time goes, per render quality: the render call at
+  16/64/256 px, the same with MuJoCo's floor-reflection pass toggled (a diagnostic: it changes
+  the image), triangles drawn, and the physics step beside it.
 - ``closed-loop``: ``cogrobot eval`` of one policy, serial (``--workers 1``, the baseline) and with
   ``--workers N`` on the same seeds: episodes/s end to end (worker start-up included) and in the
   steady state (the first result of each worker excluded), their ratio, and whether the two give
@@ -103,22 +104,34 @@ def step_times(sim, steps: int) -> tuple[float, float]:
     return (time.perf_counter() - t) / steps * 1e3, (time.process_time() - c) / steps * 1e3
 
 
+def quality_modes(name: str) -> list[str | None]:
+    """The ``render_quality`` values simulator ``name`` has in the tree on ``sys.path`` ([None]: it has none)."""
+    from cogrobot.registry import get_registry
+
+    field = get_registry().get("simulator", name).Config.model_fields.get("render_quality")
+    return list(field.annotation.__args__) if field is not None else [None]
+
+
 def steps_worker(args) -> None:
-    """In the tree on ``sys.path``: physics-only and rendered ms per step of each simulator, one round."""
+    """In the tree on ``sys.path``: physics-only and rendered ms per step of each simulator (each render
+    quality it has), one round."""
     import cogrobot
     from cogrobot.registry import get_registry
 
     out = {"code": str(Path(cogrobot.__file__).parent.parent), "sims": {}}
     for name, task in SIMS.items():
-        sims = {r: get_registry().build("simulator", name, {"task": task, "render": r, "image_size": args.size})
-                for r in (False, True)}  # fmt: skip
+        base = {"task": task, "image_size": args.size}
+        variants = {"physics": {**base, "render": False}}
+        for q in quality_modes(name):
+            quality = {} if q is None else {"render_quality": q}
+            variants["rendered" if q is None else f"rendered {q}"] = {**base, "render": True, **quality}
+        sims = {k: get_registry().build("simulator", name, cfg) for k, cfg in variants.items()}
         try:
-            physics, rendered = step_times(sims[False], args.steps), step_times(sims[True], args.steps)
+            times = {k: step_times(sim, args.steps) for k, sim in sims.items()}
         finally:
-            for s in sims.values():
-                s.close()
-        out["sims"][name] = {"physics_ms": physics[0], "physics_cpu_ms": physics[1],
-                             "render_ms": rendered[0], "render_cpu_ms": rendered[1]}  # fmt: skip
+            for sim in sims.values():
+                sim.close()
+        out["sims"][name] = {k: {"ms": w, "cpu_ms": c} for k, (w, c) in times.items()}
     Path(args.worker).write_text(json.dumps(out))
 
 
@@ -155,25 +168,32 @@ def bench_steps(args) -> dict:
     for name in SIMS:
         print(f"\n{name} at {args.size} px, ms per control step, medians of {len(rounds)} rounds "
               f"(ratio: rendered / physics only, the baseline, measured in the same process)")  # fmt: skip
-        print("| tree | physics ms | rendered ms | rendered/physics | min-max | physics cpu ms | rendered cpu ms |")
-        print("|---|---|---|---|---|---|---|")
+        print("| tree | rendering | physics ms | rendered ms | rendered/physics | min-max | physics cpu ms | "
+              "rendered cpu ms |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|---|")
         result[name] = {}
         for tag in ("base", "new") if base else ("new",):
             rows = [r[tag][name] for r in rounds]
-            ratios = [r["render_ms"] / r["physics_ms"] for r in rows]
-            cpu_ratios = [r["render_cpu_ms"] / r["physics_cpu_ms"] for r in rows]
-            fig = {k: med(r[k] for r in rows) for k in rows[0]}
-            fig.update(ratio=med(ratios), ratios=ratios, cpu_ratio=med(cpu_ratios))
-            print(f"| {tag} | {fig['physics_ms']:.1f} | {fig['render_ms']:.1f} | {fig['ratio']:.2f} | "
-                  f"{min(ratios):.2f}-{max(ratios):.2f} | {fig['physics_cpu_ms']:.1f} | {fig['render_cpu_ms']:.1f} "
-                  f"(x{fig['cpu_ratio']:.2f}) |")  # fmt: skip
-            result[name][tag] = fig
+            for mode in [k for k in rows[0] if k != "physics"]:
+                ratios = [r[mode]["ms"] / r["physics"]["ms"] for r in rows]
+                cpu_ratios = [r[mode]["cpu_ms"] / r["physics"]["cpu_ms"] for r in rows]
+                fig = {"physics_ms": med(r["physics"]["ms"] for r in rows),
+                       "physics_cpu_ms": med(r["physics"]["cpu_ms"] for r in rows),
+                       "render_ms": med(r[mode]["ms"] for r in rows),
+                       "render_cpu_ms": med(r[mode]["cpu_ms"] for r in rows),
+                       "ratio": med(ratios), "ratios": ratios,
+                       "cpu_ratio": med(cpu_ratios), "cpu_ratios": cpu_ratios}  # fmt: skip
+                print(f"| {tag} | {mode} | {fig['physics_ms']:.1f} | {fig['render_ms']:.1f} | {fig['ratio']:.2f} | "
+                      f"{min(ratios):.2f}-{max(ratios):.2f} | {fig['physics_cpu_ms']:.1f} | {fig['render_cpu_ms']:.1f} "
+                      f"(x{fig['cpu_ratio']:.2f}, {min(cpu_ratios):.2f}-{max(cpu_ratios):.2f}) |")  # fmt: skip
+                result[name][f"{tag} {mode}"] = fig
     return result
 
 
 # ------------------------------------------------------------------------------------ render
 def render_ms(sim, reflect: bool, reps: int) -> float:
-    """CPU ms of one robosuite render call (draw + read back) of the simulator's camera, reflection on or off."""
+    """CPU ms of one robosuite render call (draw + read back) of the simulator's camera, reflection on or off
+    (left so: the caller restores it)."""
     import mujoco
 
     flags, size = sim.env.sim._render_context_offscreen.scn.flags, sim.config.image_size
@@ -181,12 +201,12 @@ def render_ms(sim, reflect: bool, reps: int) -> float:
     c = time.process_time()
     for _ in range(reps):
         sim.env.sim.render(camera_name=sim.config.camera, width=size, height=size)
-    flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 1
     return (time.process_time() - c) / reps * 1e3
 
 
 def bench_render(args) -> dict:
-    """Where a robosuite frame's time goes (this tree): size, the reflection pass, triangles, physics."""
+    """Where a robosuite frame's time goes (this tree), per render quality: size, the reflection pass,
+    triangles, and the physics step beside it."""
     import mujoco
 
     from cogrobot.registry import get_registry
@@ -198,30 +218,39 @@ def bench_render(args) -> dict:
         out["physics_ms"] = med(step_times(physics, args.steps)[1] for _ in range(args.rounds))
     finally:
         physics.close()
-    for size in (16, args.size, 256):
-        sim = get_registry().build("simulator", "robosuite", {"image_size": size})
-        try:
-            sim.reset(0)
-            ctx = sim.env.sim._render_context_offscreen
-            rounds = [(render_ms(sim, True, reps), render_ms(sim, False, reps)) for _ in range(args.rounds)]
-            m = sim.model
-            faces = sum(int(m.mesh_facenum[m.geom_dataid[g.objid]]) for g in ctx.scn.geoms[: ctx.scn.ngeom]
-                        if g.type == mujoco.mjtGeom.mjGEOM_MESH and g.objtype == mujoco.mjtObj.mjOBJ_GEOM)  # fmt: skip
-            out[size] = {"render_cpu_ms": med(r[0] for r in rounds), "no_reflection_cpu_ms": med(r[1] for r in rounds),
-                         "mesh_triangles": faces, "geoms": ctx.scn.ngeom}  # fmt: skip
-            del ctx  # robosuite frees its render context when the last reference goes: not after close
-        finally:
-            sim.close()
+    sizes = (16, args.size, 256)
+    for quality in quality_modes("robosuite"):
+        for size in sizes:
+            cfg = {"image_size": size, **({} if quality is None else {"render_quality": quality})}
+            sim = get_registry().build("simulator", "robosuite", cfg)
+            try:
+                sim.reset(0)
+                ctx = sim.env.sim._render_context_offscreen
+                own = bool(ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION])  # the quality's own setting
+                rounds = [(render_ms(sim, own, reps), render_ms(sim, not own, reps)) for _ in range(args.rounds)]
+                ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(own)
+                m, mesh, geom = sim.model, mujoco.mjtGeom.mjGEOM_MESH, mujoco.mjtObj.mjOBJ_GEOM
+                faces = sum(int(m.mesh_facenum[m.geom_dataid[g.objid]]) for g in ctx.scn.geoms[: ctx.scn.ngeom]
+                            if g.type == mesh and g.objtype == geom)  # fmt: skip
+                out[f"{quality} {size}"] = {"render_cpu_ms": med(r[0] for r in rounds),
+                                            "other_reflection_cpu_ms": med(r[1] for r in rounds), "reflection": own,
+                                            "mesh_triangles": faces, "geoms": ctx.scn.ngeom}  # fmt: skip
+                del ctx  # robosuite frees its render context when the last reference goes: not after close
+            finally:
+                sim.close()
     print(f"\nrobosuite two-arm-lift: one render call (CPU ms, medians of {args.rounds} rounds); physics step "
           f"{out['physics_ms']:.1f} ms CPU")  # fmt: skip
-    print("| size | render ms | render / physics step | without the floor reflection (changes the image) | "
-          "mesh triangles drawn |")  # fmt: skip
-    print("|---|---|---|---|---|")
-    for size in (16, args.size, 256):
-        r = out[size]
-        print(f"| {size} | {r['render_cpu_ms']:.1f} | {r['render_cpu_ms'] / out['physics_ms']:.2f} | "
-              f"{r['no_reflection_cpu_ms']:.1f} ({r['no_reflection_cpu_ms'] / r['render_cpu_ms']:.2f}) | "
-              f"{r['mesh_triangles']} x 2 passes |")  # fmt: skip
+    print("| quality | size | render ms | render / physics step | with the floor reflection toggled (changes the "
+          "image) | mesh triangles drawn |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    for quality in quality_modes("robosuite"):
+        for size in sizes:
+            r = out[f"{quality} {size}"]
+            passes = 2 if r["reflection"] else 1
+            print(f"| {quality or 'default'} | {size} | {r['render_cpu_ms']:.1f} | "
+                  f"{r['render_cpu_ms'] / out['physics_ms']:.2f} | reflection {'off' if r['reflection'] else 'on'}: "
+                  f"{r['other_reflection_cpu_ms']:.1f} ({r['other_reflection_cpu_ms'] / r['render_cpu_ms']:.2f}) | "
+                  f"{r['mesh_triangles']} x {passes} pass{'es' if passes > 1 else ''} |")  # fmt: skip
     return out
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -144,3 +145,115 @@ def test_task_without_expert_says_which_tasks_have_one(monkeypatch):
             s.expert()
     finally:
         s.close()
+
+
+def _scene_triangles(sim) -> int:
+    """Mesh triangles in the scene robosuite last drew (each visible mesh geom's mesh)."""
+    import mujoco
+
+    m, scn = sim.model, sim.env.sim._render_context_offscreen.scn
+    return sum(
+        int(m.mesh_facenum[m.geom_dataid[g.objid]])
+        for g in scn.geoms[: scn.ngeom]
+        if g.type == mujoco.mjtGeom.mjGEOM_MESH and g.objtype == mujoco.mjtObj.mjOBJ_GEOM
+    )
+
+
+def test_fast_render_quality_changes_the_pixels_not_the_physics_nor_the_bodies_they_show():
+    """render_quality fast (decimated visual meshes, no floor reflection) against full: the expert's states are
+    bit-identical, the collision model is the same, the frame looks alike and geometry() maps its pixels to the
+    same bodies."""
+    import mujoco
+
+    sims = {q: RobosuiteSim({"render_quality": q, "image_size": 64, "horizon": 60}) for q in ("full", "fast")}
+    try:
+        full, fast = sims["full"], sims["fast"]
+        assert full.fast_meshes == 0 and fast.fast_meshes >= 40  # 21 files, most used by both robots
+        m0, m1 = full.model, fast.model
+        collides = (m0.geom_contype | m0.geom_conaffinity) > 0
+        assert collides.sum() > 20 and np.array_equal(collides, (m1.geom_contype | m1.geom_conaffinity) > 0)
+        for name in ("body_mass", "body_inertia", "body_ipos", "body_iquat", "body_pos", "body_quat", "dof_armature"):
+            np.testing.assert_array_equal(getattr(m0, name), getattr(m1, name), err_msg=name)
+        for name in ("geom_size", "geom_pos", "geom_quat", "geom_rbound", "geom_friction", "geom_dataid"):
+            np.testing.assert_array_equal(getattr(m0, name)[collides], getattr(m1, name)[collides], err_msg=name)
+        flag = mujoco.mjtRndFlag.mjRND_REFLECTION
+        for seed in (0, 3):
+            states, frames = {}, {}
+            for q, s in sims.items():
+                obs = s.reset(seed)
+                expert = s.expert()
+                expert.reset(s)
+                states[q], frames[q] = [np.r_[s.data.qpos, s.data.qvel]], [obs.image]
+                for _ in range(25):
+                    obs = s.step(expert.act(obs))
+                    states[q].append(np.r_[s.data.qpos, s.data.qvel])
+                    frames[q].append(obs.image)
+            # after resets too: one pass (fast) or two (full)
+            assert full.env.sim._render_context_offscreen.scn.flags[flag] == 1
+            assert fast.env.sim._render_context_offscreen.scn.flags[flag] == 0
+            np.testing.assert_array_equal(np.stack(states["full"]), np.stack(states["fast"]))
+            diff = np.abs(np.stack(frames["full"]).astype(int) - np.stack(frames["fast"]).astype(int))
+            assert 0 < diff.mean() < 6, diff.mean()  # measured: 2.7-2.9 of 255
+        assert _scene_triangles(fast) * 4 < _scene_triangles(full)  # 75,252 against 335,752 (and one pass, not two)
+        g0, g1 = full.geometry().cameras["frontview"], fast.geometry().cameras["frontview"]
+        assert (g0.body == g1.body).mean() > 0.97  # measured: 0.995; the rest at silhouettes
+        same = (g0.body == g1.body) & (g0.body >= 0)
+        assert np.median(np.abs(g0.depth - g1.depth)[same]) < 0.005
+        shown = [set(b for b, n in zip(*np.unique(g.body, return_counts=True)) if n >= 4) for g in (g0, g1)]
+        assert shown[0] == shown[1], shown
+    finally:
+        for s in sims.values():
+            s.close()
+
+
+def test_fast_meshes_are_the_manifests_and_a_missing_or_corrupt_one_is_named(tmp_path):
+    """The shipped meshes are those manifest.json lists (with their source, robosuite version and ratio); a
+    missing or altered file, or an unreadable manifest, is a one-line error naming it."""
+    import json
+    import shutil
+
+    import robosuite
+
+    from cogrobot.core.errors import PluginError
+    from cogrobot.plugins.sim_robosuite import FAST_MESHES, fast_mesh_files
+
+    manifest = json.loads((FAST_MESHES / "manifest.json").read_text())
+    assert manifest["robosuite"] == robosuite.__version__
+    files = fast_mesh_files()
+    assert sorted(files.values()) == sorted(FAST_MESHES.rglob("*.obj")) and len(files) == 21
+    for rel, entry in manifest["meshes"].items():
+        assert (Path(robosuite.__file__).parent / "models" / "assets" / rel).is_file()
+        assert entry["ratio"] == round(entry["fast_faces"] / entry["faces"], 4) < 0.6
+    for damage in ("missing", "corrupt", "manifest"):
+        folder = tmp_path / damage
+        shutil.copytree(FAST_MESHES, folder)
+        victim = folder / "robots/panda/obj_meshes/link1_vis/link1_vis.obj"
+        if damage == "missing":
+            victim.unlink()
+        elif damage == "corrupt":
+            victim.write_text(victim.read_text()[:1000])
+        else:
+            victim = folder / "manifest.json"
+            victim.write_text("{")
+        with pytest.raises(PluginError, match=damage if damage != "manifest" else "cannot read") as err:
+            fast_mesh_files(folder)
+        assert str(victim) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_render_quality_is_part_of_the_demonstrations_cache_key():
+    """cogrobot run keys its episodes stage by the resolved simulator config: the default (fast) is written
+    into it, so demos made in full (or before the field existed) are not reused for fast."""
+    from cogrobot.assembler import Assembler
+    from cogrobot.config import load_config
+    from cogrobot.experiment.pipeline import stage_key
+    from cogrobot.experiment.stages import default_stages
+    from cogrobot.registry import get_registry
+
+    (episodes,) = [s for s in default_stages() if s.name == "episodes"]
+
+    def key(*sets):
+        assembler = Assembler(load_config(None, {"simulator": "robosuite"}, list(sets)), get_registry())
+        assert assembler.config.simulator.params["render_quality"] in ("fast", "full")
+        return stage_key(assembler.config, episodes, "", episodes.fingerprint(assembler))
+
+    assert key() == key("simulator.render_quality=fast") != key("simulator.render_quality=full")

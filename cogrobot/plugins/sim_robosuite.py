@@ -9,11 +9,22 @@ becomes robosuite's gripper command 1 - 2g (-1 opens, +1 closes, 0 holds).
 Images come from one camera at ``image_size`` x ``image_size``, the right way up (robosuite's
 ``IMAGE_CONVENTION = "opencv"``); robosuite's other observables are switched off (nothing reads
 them). The experts for each task are in ``cogrobot.sim.robosuite_experts``.
+
+``render_quality: fast`` (the default) draws the same scene with 22% of the triangles, once
+instead of twice (a 64 px frame 5x less CPU on llvmpipe, a rendered step 2.1-2.2 physics steps
+instead of 5.5-6.7: docs/simulation.md): visual-only meshes (every geom using them has contype =
+conaffinity = 0) whose file has a decimated version under ``cogrobot/assets/robosuite_fast/``
+(``scripts/make_fast_meshes.py``: the Panda links, the Panda hand and fingers, the Rethink
+pedestal; listed with their sha256 in its ``manifest.json``) are loaded from it, and MuJoCo's
+floor-reflection pass is off. Collision geoms, masses and inertias are untouched, so the physics
+is bit-identical to ``full`` (tested); only the pixels change.
 """
 
 from __future__ import annotations
 
+import functools
 import os
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -30,6 +41,8 @@ TASKS = {
     "two-arm-transport": ("TwoArmTransport", "move the object from one bin to the other bin with both arms"),
     "two-arm-peg-in-hole": ("TwoArmPegInHole", "insert the peg held by one arm into the hole held by the other arm"),
 }
+#: decimated visual meshes, at the robosuite asset's relative path (scripts/make_fast_meshes.py)
+FAST_MESHES = Path(__file__).resolve().parent.parent / "assets" / "robosuite_fast"
 ROBOTS = ("Panda", "Sawyer", "IIWA", "Jaco", "Kinova3", "UR5e", "Baxter")
 BIMANUAL_ROBOTS = ("Baxter",)
 
@@ -61,6 +74,74 @@ def _joint_position_controller(kp: float) -> dict:
     return cfg
 
 
+@functools.cache
+def fast_mesh_files(folder: Path = FAST_MESHES) -> dict[str, Path]:
+    """robosuite asset path (relative to its ``models/assets``) -> decimated mesh file, from ``folder``'s
+    ``manifest.json``; each file checked against the manifest's sha256 (a PluginError naming a missing or
+    corrupt file)."""
+    import hashlib
+    import json
+    import logging
+
+    fix = "reinstall cogrobot, regenerate it with scripts/make_fast_meshes.py, or set render_quality=full"
+    manifest = folder / "manifest.json"
+    try:
+        data = json.loads(manifest.read_text())
+        meshes = {rel: (folder / entry["file"], entry["sha256"]) for rel, entry in data["meshes"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise PluginError(f"simulator 'robosuite': render_quality fast cannot read {manifest} ({exc}); {fix}") from None
+    for path, digest in meshes.values():
+        try:
+            ok = hashlib.sha256(path.read_bytes()).hexdigest() == digest
+        except OSError:
+            raise PluginError(
+                f"simulator 'robosuite': render_quality fast needs {path}, which is missing; {fix}"
+            ) from None
+        if not ok:
+            raise PluginError(f"simulator 'robosuite': {path} is corrupt (its sha256 is not {manifest.name}'s); {fix}")
+    import robosuite
+
+    if data.get("robosuite") != robosuite.__version__:
+        logging.getLogger(__name__).warning(
+            "render_quality fast: the meshes in %s were made from robosuite %s's, this is robosuite %s",
+            folder, data.get("robosuite"), robosuite.__version__,
+        )  # fmt: skip
+    return {rel: path for rel, (path, _) in meshes.items()}
+
+
+def fast_visual_meshes(xml: str, assets: Path, files: dict[str, Path]) -> tuple[str, int]:
+    """``xml`` (a robosuite model, mesh files resolved to the robosuite install) with each visual-only
+    mesh that has a decimated version in ``files`` (:func:`fast_mesh_files`) loaded from there; and how
+    many were swapped.
+
+    ``assets`` is robosuite's ``models/assets`` folder. A mesh is visual-only when no geom that uses it
+    can collide (contype and conaffinity both 0; robosuite's models set both on their visual geoms and
+    use no default classes; a geom that leaves them to a default counts as colliding), so collisions
+    never see the change.
+    """
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(xml)
+    collides = {
+        g.get("mesh")
+        for g in root.iter("geom")
+        if g.get("mesh") is not None and (g.get("contype", "1") != "0" or g.get("conaffinity", "1") != "0")
+    }
+    assets, swapped = assets.resolve(), 0
+    for mesh in root.iter("mesh"):
+        file = mesh.get("file")
+        if file is None or mesh.get("name") in collides:
+            continue
+        try:
+            rel = Path(file).resolve().relative_to(assets).as_posix()
+        except ValueError:
+            continue
+        if rel in files:
+            mesh.set("file", str(files[rel]))
+            swapped += 1
+    return ET.tostring(root, encoding="unicode"), swapped
+
+
 class RobosuiteSim(Simulator):
     """robosuite bimanual tasks (TwoArmLift, TwoArmHandover, TwoArmTransport, TwoArmPegInHole)."""
 
@@ -90,6 +171,12 @@ class RobosuiteSim(Simulator):
             description="Render without shadows and multisampling (about 10x faster "
             "on a CPU renderer; small images barely change).",
         )
+        render_quality: Literal["fast", "full"] = Field(
+            "fast",
+            description="fast: decimated visual meshes of the Panda arms, grippers and pedestals (22% of the "
+            "triangles) and no floor reflection (drawn once, not twice): a frame about 5x less CPU on llvmpipe, "
+            "physics bit-identical; full: robosuite's own meshes and the floor reflection (the images before).",
+        )
 
     def __init__(self, config=None):
         super().__init__(config)
@@ -115,8 +202,23 @@ class RobosuiteSim(Simulator):
         import logging
 
         logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
-        self.env = robosuite.make(
-            TASKS[cfg.task][0],
+        from robosuite.environments.base import REGISTERED_ENVS
+
+        env_cls = REGISTERED_ENVS[TASKS[cfg.task][0]]
+        # robosuite.make(name, ...) is env_cls(...); made in two steps to put the fast meshes into the XML
+        # it compiles in __init__ (its XML processors start with self.edit_model_xml, looked up on the instance)
+        self.env = env_cls.__new__(env_cls)
+        self.fast_meshes = 0
+        if cfg.render_quality == "fast":
+            assets, resolve = Path(robosuite.__file__).parent / "models" / "assets", self.env.edit_model_xml
+            files = fast_mesh_files()
+
+            def edit_model_xml(xml: str) -> str:
+                xml, self.fast_meshes = fast_visual_meshes(resolve(xml), assets, files)
+                return xml
+
+            self.env.edit_model_xml = edit_model_xml
+        self.env.__init__(
             robots=list(cfg.robots),
             env_configuration="single-robot" if bimanual else cfg.env_configuration,
             controller_configs=_joint_position_controller(cfg.kp),
@@ -140,6 +242,11 @@ class RobosuiteSim(Simulator):
             ctx.gl_ctx.make_current()
             ctx.con.free()
             ctx._set_mujoco_context_and_buffers()
+        if cfg.render and cfg.render_quality == "fast":
+            import mujoco
+
+            # the floor's mirror pass draws every visible geom a second time (reflectance 0.01: faint)
+            self.env.sim._render_context_offscreen.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         # robosuite updates ~26 proprioceptive and object observables at every physics substep (25 per
         # control step); nothing here reads them (state comes from data.qpos): only the camera stays on
         for name in self.env.observation_names:
