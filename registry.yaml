@@ -776,3 +776,9 @@ plugins:
       default: true
       description: Render without shadows and multisampling (about 10x faster on a CPU renderer; small
         images barely change).
+    render_quality:
+      type: Literal['fast', 'full']
+      default: fast
+      description: 'fast: decimated visual meshes of the Panda arms, grippers and pedestals (22% of the
+        triangles) and no floor reflection (drawn once, not twice): a frame about 5x less CPU on llvmpipe,
+        physics bit-identical; full: robosuite''s own meshes and the floor reflection (the images before).'
