@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 
 from cogrobot.core import DataError
-from cogrobot.core.types import EpisodeGeometry
 from cogrobot.data.episodes import read_episode, write_episode
 from cogrobot.data.exact_flow import clip_exact_flow, clips_exact_flow, exact_flow, geometry_flow, resize_flow
 from cogrobot.data.geometry import has_geometry, read_geometry, write_episode_with_geometry
-from cogrobot.data.synthetic import synthetic_episode
+from cogrobot.data.synthetic import synthetic_episode, synthetic_geometry
 
 H = W = 32
 F = 30.0
@@ -144,33 +143,9 @@ def test_resize_flow_scales_and_averages_only_valid_pixels():
     np.testing.assert_allclose(out[..., 0], 1.5, atol=1e-5)
 
 
-def _geometry(steps=6, size=16, seed=0):
-    """A synthetic stored geometry: a world plane and a body 1 square translating right 0.02 m per step."""
-    rng = np.random.default_rng(seed)
-    f = 15.0
-    k = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1]])
-    body = np.zeros((steps, size, size), np.int16)
-    depth = np.full((steps, size, size), 1.5, np.float32)
-    pose = np.tile(np.eye(3, 4), (steps, 2, 1, 1))
-    for t in range(steps):
-        x0 = 4 + int(round(f * 0.02 * t / 1.2))
-        body[t, 4:10, x0 : x0 + 5] = 1
-        depth[t][body[t] == 1] = 1.2
-        pose[t, 1, 0, 3] = 0.02 * t
-    depth += rng.uniform(0, 1e-4, depth.shape).astype(np.float32)
-    return EpisodeGeometry(
-        depth={"top": depth},
-        body={"top": body},
-        intrinsics={"top": k},
-        extrinsics={"top": np.tile(np.eye(4), (steps, 1, 1))},
-        body_pose=pose,
-        body_names=("world", "cube"),
-    )
-
-
 def test_geometry_round_trip_beside_an_unchanged_episode(tmp_path):
     ep = synthetic_episode(steps=6, size=16, cameras=("top",))
-    geo = _geometry()
+    geo = synthetic_geometry()
     path = tmp_path / "ep.hdf5"
     write_episode_with_geometry(path, ep, geo)
     back = read_episode(path)  # the episode reader neither needs nor sees the geometry
@@ -199,7 +174,7 @@ def test_episode_without_geometry_still_loads_and_says_how_to_record_it(tmp_path
 
 
 def test_mismatched_geometry_is_refused_before_writing(tmp_path):
-    geo = _geometry(steps=5)
+    geo = synthetic_geometry(steps=5)
     with pytest.raises(DataError, match="geometry has 5 steps but the episode has 6"):
         write_episode_with_geometry(tmp_path / "x.hdf5", synthetic_episode(steps=6, size=16, cameras=("top",)), geo)
     assert not list(tmp_path.iterdir())
@@ -207,7 +182,7 @@ def test_mismatched_geometry_is_refused_before_writing(tmp_path):
 
 def test_clip_exact_flow_reads_the_clip_and_resizes_like_the_frames(tmp_path):
     ep = synthetic_episode(steps=6, size=16, cameras=("top",))
-    geo = _geometry()
+    geo = synthetic_geometry()
     path = tmp_path / "ep.hdf5"
     write_episode_with_geometry(path, ep, geo)
     idx = np.array([0, 2, 4])
@@ -230,7 +205,7 @@ def test_lerobot_export_and_aloha_import_of_an_episode_with_geometry(tmp_path):
     from cogrobot.data.lerobot import export_lerobot, iter_lerobot
 
     ep = synthetic_episode(steps=6, size=16, cameras=("top",))
-    write_episode_with_geometry(tmp_path / "eps" / "ep.hdf5", ep, _geometry())
+    write_episode_with_geometry(tmp_path / "eps" / "ep.hdf5", ep, synthetic_geometry())
     export_lerobot(tmp_path / "eps", tmp_path / "lr")
     (_, back), *_ = list(iter_lerobot(tmp_path / "lr"))
     np.testing.assert_array_equal(back.images["top"], ep.images["top"])
