@@ -3,13 +3,14 @@ policy and whether to compile, and that says what the CPU can do (AVX-512, nativ
 
 On a machine whose cores another process holds, torch's default (one thread per core) collapses:
 every parallel region waits for the thread that shares its core with the other process, and
-OpenMP's spinning waits take CPU from the threads doing the work (measured 3-8x slower than one
-thread with a CPU hog on one of 2 cores). The policy here:
+OpenMP's spinning waits take CPU from the threads doing the work (3-10x slower than one thread
+with a CPU hog on one of 2 cores, benchmarks/bench_generator.py --busy). The policy here:
 
 - **OpenMP waits** (:func:`prepare_environment`, before torch loads): threads spin at most
-  ``GOMP_SPINCOUNT=SPIN_COUNT`` iterations (libgomp's default is 300000, about 10 ms of
-  spinning per wait; ``KMP_BLOCKTIME`` for Intel's OpenMP likewise), then sleep. A variable the
-  user set is left alone.
+  ``GOMP_SPINCOUNT=SPIN_COUNT`` iterations (libgomp's default is 300000, milliseconds of spinning
+  per wait; ``KMP_BLOCKTIME`` for Intel's OpenMP likewise), then sleep: long enough to bridge the
+  gaps between eager ops on an idle machine, short enough not to hold a contended core. A variable
+  the user set is left alone.
 - **Threads** (:func:`configure_threads`): an explicit count (``cogrobot --threads N``,
   ``COGROBOT_THREADS``, or ``OMP_NUM_THREADS``) is used as it is. Otherwise ("auto") the count is
   the cores this process may use (affinity, cgroup quota) less the cores other processes keep busy
