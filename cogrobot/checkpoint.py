@@ -54,6 +54,16 @@ def save(component: Component, directory: str | Path, extra: dict[str, torch.Ten
     return directory
 
 
+def _format_error(component: torch.nn.Module, state: dict[str, torch.Tensor]) -> str | None:
+    """What a submodule with ``format_error(state, prefix)`` (weights that know their format) says of ``state``."""
+    for name, module in component.named_modules():
+        check = getattr(module, "format_error", None)
+        why = check(state, f"{name}." if name else "") if callable(check) else None
+        if why:
+            return why
+    return None
+
+
 def load(directory: str | Path, registry, map_location: str = "cpu") -> Component:
     """Rebuild a saved component by name and load its weights (strictly: every tensor must match)."""
     directory = Path(directory)
@@ -65,6 +75,9 @@ def load(directory: str | Path, registry, map_location: str = "cpu") -> Componen
         if not weights.is_file():
             raise DataError(f"{weights}: missing weights file")
         state = load_file(str(weights), device=map_location)
+        why = _format_error(component, state)  # weights of another layout: say so, not which tensors lack
+        if why:
+            raise DataError(f"{weights}: {why}")
         own = set(component.state_dict())
         missing, unexpected = own - state.keys(), state.keys() - own
         if missing:

@@ -2,10 +2,19 @@
 
 import pytest
 import torch
+from safetensors.torch import load_file
 
 from cogrobot.core import VideoBatch
 from cogrobot.core.errors import ConfigError, DataError
-from cogrobot.models.autoencoder import CausalConv3d, CausalVideoAutoencoder
+from cogrobot.models.autoencoder import (
+    FORMAT,
+    CausalTemporalConv,
+    CausalVideoAutoencoder,
+    TimeDown,
+    TimeUp,
+    depth_to_space,
+    space_to_depth,
+)
 from cogrobot.registry import get_registry
 
 
@@ -15,13 +24,35 @@ def _video(b=1, f=17, s=16, seed=0):
 
 
 @pytest.mark.parametrize("frames", [9, 2, 1])
-def test_causal_conv_is_a_conv3d_front_padded_with_frame_zero(frames):
-    conv = CausalConv3d(5, 7)
-    x = torch.randn(2, frames, 5, 8, 8)  # (B, F, C, H, W)
-    xc = x.transpose(1, 2)  # (B, C, F, H, W)
+def test_temporal_conv_is_a_kt_x_1_x_1_conv3d_front_padded_with_frame_zero(frames):
+    conv = CausalTemporalConv(5, 7)
+    x = torch.randn(2, frames, 4, 6, 5)  # (B, F, H, W, C)
+    xc = x.permute(0, 4, 1, 2, 3)  # (B, C, F, H, W)
     padded = torch.cat([xc[:, :, :1].expand(-1, -1, 2, -1, -1), xc], dim=2)
-    ref = torch.nn.functional.conv3d(padded, conv.weight, conv.bias, padding=(0, 1, 1)).transpose(1, 2)
+    weight = conv.weight.view(7, 3, 5).transpose(1, 2)[..., None, None]  # (Co, Ci, kt, 1, 1), taps oldest first
+    ref = torch.nn.functional.conv3d(padded, weight, conv.bias).permute(0, 2, 3, 4, 1)
     torch.testing.assert_close(conv(x), ref, atol=1e-5, rtol=1e-5)
+
+
+def test_space_to_depth_is_pixel_unshuffle_and_depth_to_space_inverts_it():
+    x = torch.randn(2, 3, 5, 8, 8)  # (B, F, C, H, W)
+    s2d = space_to_depth(x.permute(0, 1, 3, 4, 2))  # (B, F, 4, 4, 4C)
+    ref = torch.nn.functional.pixel_unshuffle(x.flatten(0, 1), 2).unflatten(0, (2, 3))
+    torch.testing.assert_close(s2d.permute(0, 1, 4, 2, 3), ref)
+    torch.testing.assert_close(depth_to_space(s2d), x)
+
+
+def test_temporal_resampling_starts_as_the_pair_mean_and_a_repeat():
+    x = torch.randn(2, 9, 4, 4, 6)  # (B, 1 + 2n, H, W, C)
+    down = TimeDown(6)(x)
+    assert down.shape == (2, 5, 4, 4, 6)
+    torch.testing.assert_close(down[:, 0], x[:, 0])  # frame 0 alone
+    torch.testing.assert_close(down[:, 1:], 0.5 * (x[:, 1::2] + x[:, 2::2]))
+    up = TimeUp(6)(down)
+    assert up.shape == x.shape
+    torch.testing.assert_close(up[:, 0], down[:, 0])
+    torch.testing.assert_close(up[:, 1::2], down[:, 1:])
+    torch.testing.assert_close(up[:, 2::2], down[:, 1:])
 
 
 @pytest.mark.parametrize(("compression", "side"), [(4, 8), (8, 4)])
@@ -35,15 +66,42 @@ def test_compresses_17_frames_to_5_and_back(compression, side):
         ae.encode(_video(1, 16, 32))
 
 
-def test_latent_frames_never_see_later_frames():
+@pytest.mark.parametrize("compression", [4, 8])
+def test_latent_frame_k_depends_on_pixel_frames_up_to_4k_only(compression):
+    ae = CausalVideoAutoencoder(latent_channels=4, channels=8, spatial_compression=compression).eval()
+    video = _video(1, 17, 16).requires_grad_()
+    mean, logvar = ae.posterior(video)
+    for k in range(5):
+        (grad,) = torch.autograd.grad(mean[:, :, k].sum() + logvar[:, :, k].sum(), video, retain_graph=True)
+        seen = grad.abs().flatten(2).sum(-1)[0]  # (F,): how much each pixel frame moves latent frame k
+        assert (seen[4 * k + 1 :] == 0).all(), (k, seen)  # structurally zero, not just small
+        assert (seen[max(4 * k - 3, 0) : 4 * k + 1] > 0).all(), (k, seen)  # the frames it encodes
+
+
+@pytest.mark.parametrize("compression", [4, 8])
+def test_decoded_frame_j_depends_on_latent_frames_up_to_ceil_j_over_4_only(compression):
+    ae = CausalVideoAutoencoder(latent_channels=4, channels=8, spatial_compression=compression).eval()
+    side = 16 // compression
+    z = torch.randn(1, 4, 5, side, side, requires_grad=True)
+    video = ae.decode(z)
+    assert video.shape == (1, 17, 3, 16, 16)
+    for j in range(17):
+        (grad,) = torch.autograd.grad(video[:, j].sum(), z, retain_graph=True)
+        seen = grad.abs().sum((0, 1, 3, 4))  # (F',)
+        last = -(-j // 4)
+        assert (seen[last + 1 :] == 0).all(), (j, seen)
+        assert seen[last] > 0, (j, seen)
+
+
+def test_latent_frame_0_of_the_inp_condition_is_exactly_frame_0s():
+    """The generators' first-frame condition: [frame0, -1, -1, ...] has frame 0's own latent frame 0."""
     ae = CausalVideoAutoencoder(latent_channels=4, channels=8).eval()
-    v = _video()
-    w = v.clone()
-    w[:, 5:] = _video(seed=1)[:, 5:]  # change frames 5..16 only
+    video = _video(2)
+    blank = torch.cat([video[:, :1], -torch.ones_like(video[:, 1:])], dim=1)
     with torch.no_grad():
-        a, b = ae.encode(v), ae.encode(w)
-    torch.testing.assert_close(a[:, :, :2], b[:, :, :2])  # latent 0 <- frame 0, latent 1 <- frames 1..4
-    assert (a[:, :, 2:] - b[:, :, 2:]).abs().max() > 1e-3
+        a, b = ae.encode(video), ae.encode(blank)
+    torch.testing.assert_close(a[:, :, 0], b[:, :, 0], rtol=0, atol=0)
+    assert (a[:, :, 1:] - b[:, :, 1:]).abs().max() > 1e-3
 
 
 def _smooth_video(b=2, f=5, s=16):
@@ -107,3 +165,45 @@ def test_one_trained_autoencoder_serves_both_generators(tmp_path):
         _gen(latent_channels=3, autoencoder_path=str(path))
     with pytest.raises(ConfigError, match="autoencoder_path"):
         _gen(autoencoder_path=str(tmp_path / "missing.safetensors"))
+
+
+def _old_format(state: dict, prefix: str = "") -> dict:
+    """Saved weights as an autoencoder of format 1 wrote them (no format_version tensor)."""
+    return {k: v for k, v in state.items() if k != f"{prefix}format_version"}
+
+
+def test_weights_of_an_older_format_fail_with_one_line_saying_so(tmp_path):
+    from safetensors.torch import save_file
+
+    from cogrobot import checkpoint
+
+    a = _gen()
+    assert CausalVideoAutoencoder.format_error(a.autoencoder.state_dict()) is None
+    old = tmp_path / "old.safetensors"
+    save_file(_old_format(a.autoencoder.state_dict()), str(old))
+    with pytest.raises(DataError, match=f"format 1 and this cogrobot builds format {FORMAT}") as err:
+        _gen(autoencoder_path=str(old))
+    assert str(err.value).startswith(f"{old}: ") and "\n" not in str(err.value)
+    assert "cogrobot train autoencoder" in str(err.value)
+    # a whole generator saved with one (an old run's train/<task>/model)
+    folder = checkpoint.save(a, tmp_path / "gen")
+    state = load_file(str(folder / "model.safetensors"))
+    save_file(_old_format(state, "autoencoder."), str(folder / "model.safetensors"))
+    with pytest.raises(DataError, match=f"format 1 and this cogrobot builds format {FORMAT}") as err:
+        checkpoint.load(folder, get_registry())
+    assert str(err.value).startswith(str(folder / "model.safetensors")) and "\n" not in str(err.value)
+
+
+def test_the_autoencoder_format_keys_the_autoencoder_stage(monkeypatch):
+    """A new weight format retrains the autoencoder in ``cogrobot run`` instead of reusing an old cache entry."""
+    from cogrobot.assembler import Assembler
+    from cogrobot.config import load_config
+    from cogrobot.experiment.stages import _autoencoder_fingerprint
+    from cogrobot.models import dit_small
+
+    cls = get_registry().get("generator", "dit-small")
+    assert cls.autoencoder_config(cls.test_params)["autoencoder_format"] == FORMAT
+    assembler = Assembler(load_config(None, {"generator": "dit-small"}), get_registry())
+    now = _autoencoder_fingerprint(assembler)
+    monkeypatch.setattr(dit_small, "AUTOENCODER_FORMAT", FORMAT + 1)
+    assert _autoencoder_fingerprint(assembler) != now

@@ -20,6 +20,7 @@ from pydantic import Field, model_validator
 
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.io import atomic_path
+from cogrobot.models.autoencoder import FORMAT as AUTOENCODER_FORMAT
 from cogrobot.models.autoencoder import CausalVideoAutoencoder
 from cogrobot.models.dit import PRESETS, VideoDiT
 from cogrobot.models.latent_diffusion import DiffusionConfig, LatentDiffusionGenerator
@@ -110,6 +111,11 @@ class DitSmall(LatentDiffusionGenerator):
         return bool(cls.parse_config(config).autoencoder_path)
 
     @classmethod
+    def autoencoder_config(cls, config) -> dict:
+        """The base's fields plus the autoencoder's weight format: a new architecture retrains, never reuses."""
+        return {**super().autoencoder_config(config), "autoencoder_format": AUTOENCODER_FORMAT}
+
+    @classmethod
     def conditioner_dims(cls, config) -> tuple[int, int]:
         config = cls.parse_config(config)
         return config.latent_channels, config.hidden_size or PRESETS[config.size][0]
@@ -186,6 +192,9 @@ class DitSmall(LatentDiffusionGenerator):
         if not path.is_file():
             raise ConfigError(f"generator 'dit-small': field 'autoencoder_path': {path} does not exist")
         state = load_file(str(path))
+        stale = self.autoencoder.format_error(state)
+        if stale:
+            raise DataError(f"{path}: {stale}")
         try:
             self.autoencoder.load_state_dict(state)
         except RuntimeError as exc:
