@@ -137,7 +137,7 @@ def test_unavailable_metrics_are_notices_not_numbers(tmp_path):
     md = (tmp_path / "run" / "metrics.md").read_text()
     # lpips, fvd, epe, epe_zero_flow and the paired EPE difference (no flow: nothing to pair)
     assert path.name == "metrics.json" and md.count("| unavailable |") == 5 and "t-interval" in md
-    assert md.count("| n/a |") == 4  # the ground-truth-flow, autoencoder and compositing diagnostics do not apply
+    assert md.count("| n/a |") == 5  # the ground-truth-flow, autoencoder and compositing diagnostics do not apply
     assert markdown_table(r) == md
 
 
@@ -161,7 +161,7 @@ def test_paired_differences_and_generated_frames():
     flow_gt = torch.randn(3, 3, 16, 16, 2, generator=g)
     flow_pred = flow_gt + 0.1 * torch.randn(flow_gt.shape, generator=g)
     ev = VideoEvaluator()
-    ev.update(pred, target, flow_pred, flow_gt, generated=raw)
+    ev.update(pred, target, flow_pred, flow_gt, generated=raw, flow_generated=flow_gt + 0.5)
     r = ev.result()
     m, clips = r["metrics"], r["clips"]
     want = [c["psnr"] - c["psnr_still"] for c in clips]
@@ -170,3 +170,4 @@ def test_paired_differences_and_generated_frames():
     assert m["epe_minus_zero_flow"]["mean"] < 0  # a near-perfect flow beats predicting none
     assert m["epe_minus_zero_flow"]["mean"] == pytest.approx(m["epe"]["mean"] - m["epe_zero_flow"]["mean"], abs=1e-5)
     assert m["psnr_generated"]["mean"] < m["psnr"]["mean"]  # the noisier raw frames score lower
+    assert m["epe_generated"]["mean"] == pytest.approx(0.5 * 2**0.5, abs=1e-5)  # off by (0.5, 0.5) everywhere

@@ -262,5 +262,7 @@ def test_flow_guided_compositing_in_the_planner(run, tiny_data):
     still = everywhere.plan(frame, "task 0", 0)
     assert (still.generated == raw.frames).all() and (still.flow_video == raw.flow_video).all()  # same noise
     assert (still.frames == frame[None]).all()  # every frame the observed one
+    assert (everywhere.static_flow(still.flow_video)[1:] == 255).all()  # ... and the plan's flow is zero
+    assert (plain.static_flow(raw.flow_video) == raw.flow_video).all()  # no compositing: the flow as it is
     sft = RunDir(run).load_video_models(get_registry(), video_model="sft")
     assert planner_of(sft, sampling=SamplingConfig(static_px=1.0)).static_px == 0.0  # no flow: plans as it is

@@ -24,7 +24,7 @@ from cogrobot.core import Simulator, TextEncoder, VideoGenerator
 from cogrobot.core.errors import ConfigError
 from cogrobot.data.clips import resize_frames
 from cogrobot.data.dataset import to_uint8, to_unit
-from cogrobot.data.flowviz import keep_static
+from cogrobot.data.flowviz import keep_static, moving_mask
 from cogrobot.rundir import RunDir, VideoModels
 
 
@@ -142,6 +142,17 @@ class VideoPlanner(Planner):
         shown[0] = _resized(frame, shown.shape[1:3])  # the observation itself, not its decoding
         n = self.normalizer
         return keep_static(shown, flow_video, self.static_px, float(n["max_mag"]), float(n["gamma"]))
+
+    def static_flow(self, flow_video: np.ndarray) -> np.ndarray:
+        """``flow_video`` with the pixels compositing treats as static set to white (zero flow): the motion
+        the composited plan shows. ``static_px`` <= 0: unchanged."""
+        if self.static_px <= 0:
+            return flow_video
+        n = self.normalizer
+        moving = moving_mask(flow_video, self.static_px, float(n["max_mag"]), float(n["gamma"]))
+        out = flow_video.copy()
+        out[1:][~moving] = 255
+        return out
 
     @torch.no_grad()
     def video_from_flow(self, frame: np.ndarray, instruction: str, flow_video: np.ndarray) -> np.ndarray:

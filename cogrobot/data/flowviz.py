@@ -208,32 +208,46 @@ def end_point_error(a, b) -> float:
     return float(np.sqrt(((np.asarray(a) - np.asarray(b)) ** 2).sum(-1)).mean())
 
 
+def moving_mask(
+    flow_video: np.ndarray, threshold: float, max_mag: float, gamma: float, dilate: int = 1, size=None
+) -> np.ndarray:
+    """Where a flow video moves: (F-1, h, w) bool, True where |f_{0->i}| >= ``threshold`` pixels, dilated.
+
+    ``flow_video`` (F, H', W', 3) uint8 (white frame first) is decoded with the dataset's ``max_mag`` /
+    ``gamma``; the mask is resized (nearest) to ``size`` = (h, w) when given, then dilated by ``dilate``
+    pixels (what moves drags its edge along). The one definition of "static" that flow-guided
+    compositing (:func:`keep_static`) and the plan's flow (``cogrobot.control.planner.Plan``) share.
+    """
+    import cv2
+
+    mag = np.linalg.norm(video_to_flow(np.asarray(flow_video), max_mag, gamma), axis=-1)  # (F-1, H', W')
+    kernel = np.ones((2 * dilate + 1, 2 * dilate + 1), np.uint8) if dilate > 0 else None
+    out = []
+    for m in mag:
+        moving = (m >= threshold).astype(np.uint8)
+        if size is not None and moving.shape != tuple(size):
+            moving = cv2.resize(moving, (size[1], size[0]), interpolation=cv2.INTER_NEAREST)
+        if kernel is not None:
+            moving = cv2.dilate(moving, kernel)
+        out.append(moving > 0)
+    return np.stack(out)
+
+
 def keep_static(
     frames: np.ndarray, flow_video: np.ndarray, threshold: float, max_mag: float, gamma: float, dilate: int = 1
 ) -> np.ndarray:
     """Flow-guided compositing: the pixels a flow video says stay put are copied from the first frame.
 
     ``frames`` (F, H, W, 3) uint8 is a generated clip whose frame 0 is (or stands for) the given frame;
-    ``flow_video`` (F, H', W', 3) uint8 its flow video f_{0->i} (white frame first), decoded with the
-    dataset's ``max_mag``/``gamma``. In frame i >= 1 a pixel moves when |f_{0->i}| >= ``threshold``
-    pixels; the moving region is dilated by ``dilate`` pixels (what moves drags its edge along) and
-    every other pixel is frame 0's. A video decoder blurs the static background it re-synthesises;
-    the flow says where nothing changed, so there the known frame is exact. Returns a new array; the
-    flow video is resized (nearest) when the generators differ in size. ``threshold`` <= 0: a copy.
+    ``flow_video`` (F, H', W', 3) uint8 its flow video f_{0->i} (white frame first). In frame i >= 1 every
+    pixel outside :func:`moving_mask` (|f_{0->i}| below ``threshold`` pixels, the moving region dilated
+    by ``dilate``) is frame 0's. A video decoder blurs the static background it re-synthesises; the flow
+    says where nothing changed, so there the known frame is exact. Returns a new array; ``threshold``
+    <= 0: a copy.
     """
-    import cv2
-
     out = np.array(frames, copy=True)
     if threshold <= 0:
         return out
-    mag = np.linalg.norm(video_to_flow(np.asarray(flow_video), max_mag, gamma), axis=-1)  # (F-1, H', W')
-    h, w = out.shape[1:3]
-    kernel = np.ones((2 * dilate + 1, 2 * dilate + 1), np.uint8) if dilate > 0 else None
-    for i in range(1, len(out)):
-        moving = (mag[i - 1] >= threshold).astype(np.uint8)
-        if moving.shape != (h, w):
-            moving = cv2.resize(moving, (w, h), interpolation=cv2.INTER_NEAREST)
-        if kernel is not None:
-            moving = cv2.dilate(moving, kernel)
-        out[i] = np.where(moving[..., None] > 0, out[i], out[0])
+    moving = moving_mask(flow_video, threshold, max_mag, gamma, dilate, size=out.shape[1:3])
+    out[1:] = np.where(moving[..., None], out[1:], out[:1])
     return out

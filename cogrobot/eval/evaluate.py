@@ -47,13 +47,14 @@ METRIC_INFO = {
     "psnr_gt_flow": ("PSNR, video from ground-truth flow", "dB", "higher"),
     "ssim_gt_flow": ("SSIM, video from ground-truth flow", "", "higher"),
     "psnr_generated": ("PSNR, generator's frames before flow-guided compositing", "dB", "higher"),
+    "epe_generated": ("Flow EPE of text-to-flow's own flow, before the static mask", "px", "lower"),
     "psnr_minus_still": ("PSNR minus still-frame PSNR, paired per clip", "dB", "higher"),
     "epe_minus_zero_flow": ("Flow EPE minus zero-flow EPE, paired per clip", "px", "lower"),
 }
 #: Paired per-clip differences: name -> (metric, baseline); the interval is the difference's own.
 PAIRED = {"psnr_minus_still": ("psnr", "psnr_still"), "epe_minus_zero_flow": ("epe", "epe_zero_flow")}
 #: Diagnostics that only some runs have (a flow-to-video model, an autoencoder): "n/a" where absent.
-NOT_APPLICABLE_WHEN_ABSENT = ("psnr_autoencoder", "psnr_gt_flow", "ssim_gt_flow", "psnr_generated")
+NOT_APPLICABLE_WHEN_ABSENT = ("psnr_autoencoder", "psnr_gt_flow", "ssim_gt_flow", "psnr_generated", "epe_generated")
 PER_CLIP = (
     "psnr",
     "ssim",
@@ -66,6 +67,7 @@ PER_CLIP = (
     "psnr_gt_flow",
     "ssim_gt_flow",
     "psnr_generated",
+    "epe_generated",
 )
 
 
@@ -98,6 +100,7 @@ class VideoEvaluator:
         pred_from_gt_flow=None,
         reconstruction=None,
         generated=None,
+        flow_generated=None,
     ) -> None:
         """Add a batch: videos (B,F,3,H,W) uint8 or float [0,1]; flows (B,F',H,W,2) in pixels, f_{0->i}.
 
@@ -106,7 +109,8 @@ class VideoEvaluator:
         instead of the generated one (the upper bound a perfect text-to-flow model would give).
         ``reconstruction``: the target passed through the generator's autoencoder (the ceiling of any
         generator that decodes with it). ``generated``: the generator's own frames when ``pred`` is
-        their flow-guided composite (see ``cogrobot.control.planner.VideoPlanner.composite``).
+        their flow-guided composite (see ``cogrobot.control.planner.VideoPlanner.composite``), and
+        ``flow_generated`` text-to-flow's own flow when ``flow_pred`` is zero where the composite is static.
         """
         pred, target = M.as_video(pred, "pred"), M.as_video(target, "target")
         first = self.config.score_first_frame
@@ -155,6 +159,10 @@ class VideoEvaluator:
             self.feats["real"].append(i3d_features(self.i3d, t, **kw))
             self.feats["fake"].append(i3d_features(self.i3d, p, **kw))
         self._update_flow(flow_pred, flow_gt, b)
+        if flow_generated is None or flow_gt is None:
+            self.values["epe_generated"].extend([None] * b)
+        else:
+            self.values["epe_generated"].extend(M.epe_per_clip(flow_generated, flow_gt).tolist())
 
     def _update_flow(self, flow_pred, flow_gt, b: int) -> None:
         if flow_pred is not None and flow_gt is None:
@@ -188,7 +196,7 @@ class VideoEvaluator:
                     reason = "not a flow-guided run (no flow-to-video model)"
                 elif name == "psnr_autoencoder":
                     reason = "no autoencoder reconstruction given"
-                elif name == "psnr_generated":
+                elif name in ("psnr_generated", "epe_generated"):
                     reason = "no flow-guided compositing (sampling.static_px = 0, or no flow)"
                 else:
                     reason = "no ground-truth flow given" if name == "epe_zero_flow" else self.flow_missing

@@ -42,9 +42,10 @@ def score_video_run(
 
     Clip i is planned with noise seed ``seed + i``, sampled as ``sampling`` (a SamplingConfig; default the
     run's, see :meth:`RunDir.sampling`) with ``steps`` DDIM steps if given. With flow-guided compositing
-    (``sampling.static_px``) the scored clip is the composited plan, the generator's own frames are scored
-    beside it, and the ground-truth-flow clip is composited with the ground-truth flow. Returns the metrics
-    dict, the first ``keep_samples`` clips' arrays (ids, text, gt, gt_flow, gen_flow, pred) and the video task.
+    (``sampling.static_px``) the scored clip is the composited plan and the scored flow is zero where it
+    keeps frame 0; the generator's own frames and text-to-flow's own flow are scored beside them, and the
+    ground-truth-flow clip is composited with the ground-truth flow. Returns the metrics dict, the first
+    ``keep_samples`` clips' arrays (ids, text, gt, gt_flow, gen_flow, pred) and the video task.
     ``assembler``: the running run's, whose text encoder is reused (see ``RunDir.load_video_models``).
     """
     from cogrobot.control.planner import planner_of
@@ -67,7 +68,10 @@ def score_video_run(
         plan = planner.plan(gt[0], item["instruction"], 0)
         mag = float(item["flow_max_mag"])
         flow_gt = norm.decode(gt_flow, mag)[None]
-        flow_pred = norm.decode(plan.flow_video, mag)[None] if plan.flow_video is not None else None
+        flow_pred = flow_raw = None
+        if plan.flow_video is not None:  # with compositing: zero where the plan keeps frame 0
+            flow_pred = norm.decode(planner.static_flow(plan.flow_video), mag)[None]
+            flow_raw = norm.decode(plan.flow_video, mag)[None] if planner.static_px > 0 else None
         cid = f"{item['episode']}@{item['start']}"
         chw = lambda v: np.moveaxis(v, -1, -3)[None]  # noqa: E731  (F, H, W, 3) -> (1, F, 3, H, W)
         oracle = None
@@ -88,6 +92,7 @@ def score_video_run(
             pred_from_gt_flow=oracle,
             reconstruction=recon,
             generated=generated,
+            flow_generated=flow_raw,
         )
         if n < keep_samples:
             for k, v in zip(keep, (cid, item["instruction"], gt, gt_flow, plan.flow_video, plan.frames)):
