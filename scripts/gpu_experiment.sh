@@ -16,7 +16,7 @@
 #     SFT, which get the same steps); STEPS=N skips this and trains N steps each (AE_STEPS, T2F_STEPS);
 #  3. `cogrobot ablate --over conditioner=concat,none` (flow first, then SFT with the shared autoencoder),
 #     each run scored on CLIPS=16 validation clips with DDIM=10 steps and flow-guided compositing
-#     (sampling.static_px=1), under `timeout` so it ends at the deadline whatever the trainings cost;
+#     (sampling.static_px = 1.5 px per 64 px of frame, one-step text-to-flow), under `timeout` so it ends at the deadline whatever the trainings cost;
 #  4. `tables`: whatever finished, also after a timeout.
 # Sizes: SIZE=128 (the paper: 256; 128 px is 4x the pixels and tokens of the CPU runs' 64 px, which keeps
 # four trainings plus the CPU-side scoring inside the budget), PRESET=medium (dit-small width 384, depth 8,
@@ -26,7 +26,7 @@
 #
 # Environment overrides (defaults in brackets): SIZE [128] PRESET [medium] BATCH [16] DEMOS [60]
 # STEPS [auto] AE_STEPS T2F_STEPS [STEPS] CALIB_STEPS [15] BUDGET_S [530] CLIPS [16] DDIM [10]
-# STATIC_PX [1.0] VAL_FRACTION [0.1] SIM_WORKERS [min(8, cores)] PREP_WORKERS [min(12, cores)]
+# STATIC_PX [1.5 * SIZE / 64] VAL_FRACTION [0.1] SIM_WORKERS [min(8, cores)] PREP_WORKERS [min(12, cores)]
 # LOADER_WORKERS [4 with CUDA and 2+ GiB free in /dev/shm, else 0] DEVICE [auto; cpu hides the GPU]
 # OUT [/tmp/gpu-experiment-out]
 # WORK [/tmp/cogrobot-gpu] PY [.venv/bin/python if there, else python3] MINILM [auto; carry forces .gpu's copy].
@@ -97,7 +97,7 @@ T2F_STEPS=${T2F_STEPS:-$STEPS}
 CALIB_STEPS=${CALIB_STEPS:-15}
 CLIPS=${CLIPS:-16}
 DDIM=${DDIM:-10}
-STATIC_PX=${STATIC_PX:-1.0}
+STATIC_PX=${STATIC_PX:-$(awk "BEGIN {print 1.5 * $SIZE / 64}")}  # the default's 1.5 px at 64 px, scaled with the frame
 VAL_FRACTION=${VAL_FRACTION:-0.1}
 CORES=$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc)  # nproc alone follows OMP_NUM_THREADS
 SIM_WORKERS=${SIM_WORKERS:-$((CORES > 8 ? 8 : CORES))}
