@@ -139,6 +139,9 @@ def test_act_files_import_prepare_stats_preview(tmp_path):
     code, out = _run("data", "preview", prep, "--out", tmp_path / "pv/clip.mp4", "--clips", "1", "--split", "val")
     assert code == 0 and "clip.png and" in out
     assert iio.imread(tmp_path / "pv/clip.mp4", index=None).shape[0] == 17
+    for bad in ("0", "-3"):  # a usage error naming the option, not a traceback
+        code, out = _run("data", "preview", prep, "--out", tmp_path / "pv/x.png", "--clips", bad)
+        assert code == 2 and "'--clips'" in out and "Traceback" not in out
 
 
 def test_robomind_import(tmp_path):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -129,6 +130,10 @@ def test_trainer_learns_schedules_and_keeps_last_checkpoints(tmp_path):
     assert not torch.equal(final["net.0.weight"], ck["model"]["net.0.weight"])
     assert summary["steps"] == 30 and (out / "tb").is_dir()
     assert not any(p.name.startswith(".") for p in (out / "checkpoints").iterdir())
+    from cogrobot.io import FILE_MODE
+
+    modes = {f.relative_to(out).as_posix(): stat.S_IMODE(f.stat().st_mode) for f in out.rglob("*") if f.is_file()}
+    assert any(k.endswith(".safetensors") for k in modes) and set(modes.values()) == {FILE_MODE}, modes
 
 
 def test_grad_clip_bounds_the_update(tmp_path):

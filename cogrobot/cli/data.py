@@ -190,7 +190,7 @@ def stats_cmd(root, as_json):
 @click.argument("root", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="preview.png / .gif / .mp4 (both made).")
 @click.option("--split", default="train", show_default=True, help="Split to preview.")
-@click.option("--clips", default=4, show_default=True, help="Number of clips.")
+@click.option("--clips", default=4, show_default=True, type=click.IntRange(1), help="Number of clips (at least 1).")
 @click.option("--seed", default=0, show_default=True, help="Seed of the clip choice.")
 def preview_cmd(root, out, split, clips, seed):
     """Write an image grid and an animation of clips beside their flow videos."""

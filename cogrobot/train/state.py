@@ -28,7 +28,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from cogrobot.core.errors import DataError
-from cogrobot.io import read_json
+from cogrobot.io import FILE_MODE, read_json
 
 STEP_RE = re.compile(r"^step-(\d{8})$")
 
@@ -145,6 +145,7 @@ def save_model_weights(
 
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in (state or model.state_dict()).items()}
     save_file(tensors, str(directory / name))
+    os.chmod(directory / name, FILE_MODE)  # safetensors creates files 0600; every output is one mode
     if isinstance(model, Component) and not (directory / "config.json").exists():
         from cogrobot import __version__
 
@@ -173,6 +174,7 @@ def write_checkpoint(
         save_model_weights(model, tmp)
         opt_tensors, opt_skeleton = flatten(optimizer.state_dict())
         save_file(opt_tensors, str(tmp / "optimizer.safetensors"))
+        os.chmod(tmp / "optimizer.safetensors", FILE_MODE)
         if ema is not None:
             save_model_weights(model, tmp, "ema.safetensors", state=ema)
         sched_state = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
