@@ -71,7 +71,8 @@ def _resized(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def _to_model(frame: np.ndarray, size: tuple[int, int], device) -> torch.Tensor:
     """(H, W, 3) uint8 -> (1, 3, h, w) float in [-1, 1], cropped and resized as the training clips were."""
-    return torch.from_numpy(_resized(frame, size)).permute(2, 0, 1)[None].float().div(127.5).sub(1).to(device)
+    pixels = np.require(_resized(frame, size), requirements="W")  # a read-only (memory-mapped) frame is copied
+    return torch.from_numpy(pixels).permute(2, 0, 1)[None].float().div(127.5).sub(1).to(device)
 
 
 class VideoPlanner(Planner):
