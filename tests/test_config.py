@@ -65,6 +65,16 @@ def test_bad_overrides_are_one_line_errors(sets, types, pattern):
     assert "\n" not in str(err.value)
 
 
+def test_override_errors_name_the_flag_file_errors_the_file(tmp_path):
+    for item, what in (("nothing.x=1", "config has no field 'nothing'"), ("train.steps=abc", "field 'train.steps'")):
+        with pytest.raises(ConfigError, match=rf"^--set {item}: {what}"):
+            load_config(None, None, [item])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train: {bogus: 1}\n")
+    with pytest.raises(ConfigError, match=rf"^{bad}: section 'train' has no field 'bogus'"):
+        load_config(bad, None, ["train.lr=0.1"])  # a --set elsewhere in the section is not blamed
+
+
 def test_unknown_plugin_lists_valid_names():
     with pytest.raises(PluginError, match=r"unknown conditioner 'nope'; valid conditioners: concat, cross-attention"):
         resolve(load_config(None, {"conditioner": "nope"}), get_registry())

@@ -98,12 +98,17 @@ def _section_model(field: str) -> type[BaseModel] | None:
     return None
 
 
-def _validate(data: dict[str, Any], source: str) -> RunConfig:
+def _validate(data: dict[str, Any], source: str, sets: list[str] = ()) -> RunConfig:
+    """``data`` as a RunConfig; an error names ``source``, or the ``--set`` whose key it is about."""
     try:
         return RunConfig.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         loc = [str(p) for p in err["loc"]]
+        for item in sets:
+            parts = parse_set(item)[0]
+            if parts[: len(loc)] == loc[: len(parts)]:
+                source = f"--set {item}"
         if err["type"] == "extra_forbidden":
             owner = RunConfig if len(loc) == 1 else _section_model(loc[0])
             if owner is not None and len(loc) <= 2:
@@ -146,7 +151,7 @@ def load_config(path: str | Path | None = None, types: dict[str, str] | None = N
     """Read ``path`` (the embedded default when None), apply CLI overrides and validate."""
     src = Path(path) if path else DEFAULT_CONFIG
     data = apply_overrides(read_yaml(src), types, sets)
-    return _validate(data, str(src))
+    return _validate(data, str(src), sets)
 
 
 def resolve(config: RunConfig, registry) -> RunConfig:
