@@ -151,6 +151,14 @@ def test_low_motion_filter_counts(tmp_path):
     assert "still" not in read_manifest(tmp_path / "out")["splits"]["train"]["episodes"]
 
 
+def test_an_empty_validation_split_is_said(tmp_path, prepared):
+    one = _episodes(tmp_path / "one", n=1)
+    s = prepare_dataset(one, tmp_path / "out", CFG, progress=False)
+    assert s["clips"]["val"] == 0 and len(s["warnings"]) == 1
+    assert "validation split has 0 clips: 1 usable episode cannot be split" in s["warnings"][0]
+    assert prepared[2]["warnings"] == []  # four episodes: nothing to say
+
+
 def test_bad_episodes_skipped_and_counted(tmp_path):
     eps = _episodes(tmp_path / "eps", n=2)
     write_episode(eps / "short.hdf5", synthetic_episode(steps=10, size=48))

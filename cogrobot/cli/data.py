@@ -26,6 +26,8 @@ def _table(headers, rows) -> str:
 def _bad_lines(summary: dict) -> None:
     for b in summary.get("bad", []):
         click.echo(f"  skipped {b['episode']}: {b['error']}", err=True)
+    for w in summary.get("warnings", []):
+        click.echo(f"warning: {w}", err=True)
 
 
 @data.command("import")

@@ -202,6 +202,22 @@ def _publish(out: Path, staging: Path, manifest: dict) -> None:
     write_json(out / "manifest.json", manifest)
 
 
+def _split_warnings(cfg: DataConfig, parts: dict, counts: dict) -> list[str]:
+    """What a user should hear about the splits: an empty one that was asked for."""
+    usable = sum(len({p["name"] for p in parts[s]}) for s in store.SPLITS)
+    out = []
+    if cfg.val_fraction > 0 and counts["val"] == 0:
+        why = (
+            f"{usable} usable episode cannot be split (val_fraction {cfg.val_fraction} needs 2 or more)"
+            if usable < 2
+            else "its episodes gave no clip (too short for one clip, or all below min_motion)"
+        )
+        out.append(f"the validation split has 0 clips: {why}; scoring and held-out validation need one")
+    if counts["train"] == 0:
+        out.append("the training split has 0 clips")
+    return out
+
+
 def prepare_dataset(
     episodes, out, data: DataConfig | dict | None, flow: FlowEstimator, *, progress: bool = True
 ) -> dict:
@@ -287,6 +303,7 @@ def prepare_dataset(
         "val_stride": cfg.val_stride,
         "reused_shards": sum(bool(r.get("reused")) for r in results.values()),
         "content_hash": content_hash,
+        "warnings": _split_warnings(cfg, parts, counts),
     }
     splits = {
         s: {

@@ -139,6 +139,8 @@ def stage_prepare(ctx: RunContext, out: Path) -> dict:
     from cogrobot.data.prepare import prepare_dataset
 
     summary = prepare_dataset(ctx.results["episodes"]["episodes_dir"], out, ctx.config.data, ctx.assembler.flow())
+    for w in summary.get("warnings", []):
+        ctx.log(f"[prepare] warning: {w}")
     return {"out": str(out), **{k: v for k, v in summary.items() if isinstance(v, (int, float, str, dict, list))}}
 
 
