@@ -3,6 +3,12 @@
 ``config.json`` holds the plugin ``kind`` and ``type``, its validated config and the keyword
 arguments it was constructed with (``Component.init_args``); a nested component (a generator's
 conditioner) is stored the same way inside it, so loading rebuilds the whole object by name.
+
+``config.json`` also records the digest of each weights file written beside it
+(``"weights": {"model.safetensors": "xxh3_128:<hex>"}``); loading checks it when present (files
+saved before digests existed still load), so bytes changed inside a file are an error, not silently
+wrong weights. Weights are read through :func:`cogrobot.weights.read_weights`: a truncated or
+corrupt file, a digest mismatch or NaN/inf tensors are a one-line DataError naming the file.
 """
 
 from __future__ import annotations
@@ -11,12 +17,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
 
 from cogrobot import __version__
 from cogrobot.core import Component
 from cogrobot.core.errors import DataError
-from cogrobot.io import atomic_path, read_json, write_json
+from cogrobot.io import read_json, write_json
+from cogrobot.weights import read_weights, save_weights
 
 
 def describe(component: Component) -> dict[str, Any]:
@@ -48,9 +54,11 @@ def save(component: Component, directory: str | Path, extra: dict[str, torch.Ten
     if isinstance(component, torch.nn.Module):
         state = {k: v.detach().contiguous().cpu() for k, v in component.state_dict().items()}
         state.update(extra or {})
-        with atomic_path(directory / "model.safetensors") as tmp:
-            save_file(state, str(tmp), metadata={"cogrobot_version": __version__})
-    write_json(directory / "config.json", {"cogrobot_version": __version__, **describe(component)})
+        digest = save_weights(state, directory / "model.safetensors", metadata={"cogrobot_version": __version__})
+        weights = {"weights": {"model.safetensors": digest}}
+    else:
+        weights = {}
+    write_json(directory / "config.json", {"cogrobot_version": __version__, **describe(component), **weights})
     return directory
 
 
@@ -72,9 +80,9 @@ def load(directory: str | Path, registry, map_location: str = "cpu") -> Componen
     component = rebuild(desc, registry)
     if isinstance(component, torch.nn.Module):
         weights = directory / "model.safetensors"
-        if not weights.is_file():
-            raise DataError(f"{weights}: missing weights file")
-        state = load_file(str(weights), device=map_location)
+        digests = desc.get("weights")
+        digest = digests.get("model.safetensors") if isinstance(digests, dict) else None
+        state = read_weights(weights, device=map_location, digest=digest)
         why = _format_error(component, state)  # weights of another layout: say so, not which tensors lack
         if why:
             raise DataError(f"{weights}: {why}")
@@ -82,7 +90,13 @@ def load(directory: str | Path, registry, map_location: str = "cpu") -> Componen
         missing, unexpected = own - state.keys(), state.keys() - own
         if missing:
             raise DataError(f"{weights}: missing tensors {sorted(missing)[:5]} for {desc['kind']} '{desc['type']}'")
-        component.load_state_dict({k: state[k] for k in own})
+        try:
+            component.load_state_dict({k: state[k] for k in own})
+        except RuntimeError as exc:  # a tensor of another shape: another config than config.json says
+            first = " ".join(str(exc).split())[:200]
+            raise DataError(
+                f"{weights}: does not fit {desc['kind']} '{desc['type']}' of config.json: {first}"
+            ) from None
         if unexpected:
             component.checkpoint_extras = {k: state[k] for k in unexpected}
     return component

@@ -1,5 +1,7 @@
 """The causal video autoencoder of dit-small: compression, causality, training, freezing, sharing one copy."""
 
+import json
+
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -189,6 +191,9 @@ def test_weights_of_an_older_format_fail_with_one_line_saying_so(tmp_path):
     folder = checkpoint.save(a, tmp_path / "gen")
     state = load_file(str(folder / "model.safetensors"))
     save_file(_old_format(state, "autoencoder."), str(folder / "model.safetensors"))
+    desc = json.loads((folder / "config.json").read_text())
+    del desc["weights"]  # an old run's config.json has no digest
+    (folder / "config.json").write_text(json.dumps(desc))
     with pytest.raises(DataError, match=f"format 1 and this cogrobot builds format {FORMAT}") as err:
         checkpoint.load(folder, get_registry())
     assert str(err.value).startswith(str(folder / "model.safetensors")) and "\n" not in str(err.value)

@@ -186,12 +186,13 @@ class DitSmall(LatentDiffusionGenerator):
 
     def load_autoencoder(self, path: str | Path) -> None:
         """Load weights written by :meth:`save_autoencoder` (strict) and freeze the autoencoder."""
-        from safetensors.torch import load_file
+        from cogrobot.weights import read_weights, recorded_digest
 
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"generator 'dit-small': field 'autoencoder_path': {path} does not exist")
-        state = load_file(str(path))
+        # a trained model folder's config.json records the file's digest; a bare file has none
+        state = read_weights(path, digest=recorded_digest(path.parent, path.name))
         stale = self.autoencoder.format_error(state)
         if stale:
             raise DataError(f"{path}: {stale}")

@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 
 from cogrobot.core.errors import DataError
-from cogrobot.io import FILE_MODE, read_json
+from cogrobot.io import read_json
+from cogrobot.weights import read_weights, recorded_digest, save_weights
 
 STEP_RE = re.compile(r"^step-(\d{8})$")
 
@@ -137,19 +137,23 @@ def save_model_weights(
     directory: Path,
     name: str = "model.safetensors",
     state: dict[str, torch.Tensor] | None = None,
-) -> None:
-    """Write ``model``'s (or the given) state dict; a registered component also gets its config.json."""
+) -> str:
+    """Write ``model``'s (or the given) state dict and return its digest; a registered component
+    also gets its config.json, which records the digest of every weights file written beside it."""
     from cogrobot.checkpoint import describe
     from cogrobot.core import Component
     from cogrobot.io import write_json
 
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in (state or model.state_dict()).items()}
-    save_file(tensors, str(directory / name))
-    os.chmod(directory / name, FILE_MODE)  # safetensors creates files 0600; every output is one mode
-    if isinstance(model, Component) and not (directory / "config.json").exists():
+    digest = save_weights(tensors, directory / name)  # mode as every output (safetensors alone makes 0600)
+    if isinstance(model, Component):
         from cogrobot import __version__
 
-        write_json(directory / "config.json", {"cogrobot_version": __version__, **describe(model)})
+        cfg = directory / "config.json"
+        weights = read_json(cfg).get("weights", {}) if cfg.exists() else {}
+        desc = {"cogrobot_version": __version__, **describe(model), "weights": {**weights, name: digest}}
+        write_json(cfg, desc)
+    return digest
 
 
 def write_checkpoint(
@@ -171,14 +175,14 @@ def write_checkpoint(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        save_model_weights(model, tmp)
+        digests = {"model.safetensors": save_model_weights(model, tmp)}
         opt_tensors, opt_skeleton = flatten(optimizer.state_dict())
-        save_file(opt_tensors, str(tmp / "optimizer.safetensors"))
-        os.chmod(tmp / "optimizer.safetensors", FILE_MODE)
+        digests["optimizer.safetensors"] = save_weights(opt_tensors, tmp / "optimizer.safetensors")
         if ema is not None:
-            save_model_weights(model, tmp, "ema.safetensors", state=ema)
+            digests["ema.safetensors"] = save_model_weights(model, tmp, "ema.safetensors", state=ema)
         sched_state = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
         state = {"step": step, "optimizer": opt_skeleton, "scheduler": sched_state, "rng": rng_state(), **meta}
+        state["digests"] = digests
         (tmp / "state.json").write_text(json.dumps(state, indent=1))
         for f in tmp.iterdir():
             with open(f, "rb") as fh:
@@ -198,11 +202,14 @@ def read_checkpoint(directory: str | Path, device: str | torch.device = "cpu") -
     """Load a checkpoint folder: ``model``/``ema`` state dicts, ``optimizer`` state dict and ``state`` JSON."""
     directory = Path(directory)
     state = read_json(directory / "state.json", missing=f"{directory}: not a training checkpoint (no state.json)")
-    out = {"state": state, "model": load_file(str(directory / "model.safetensors"), device=str(device))}
-    opt = load_file(str(directory / "optimizer.safetensors"), device=str(device))
-    out["optimizer"] = unflatten(state["optimizer"], opt)
-    ema = directory / "ema.safetensors"
-    out["ema"] = load_file(str(ema), device=str(device)) if ema.is_file() else None
+    digests = state.get("digests") or {}  # absent in checkpoints written before digests existed
+
+    def read(name: str) -> dict[str, torch.Tensor]:
+        return read_weights(directory / name, device=str(device), digest=digests.get(name))
+
+    out = {"state": state, "model": read("model.safetensors")}
+    out["optimizer"] = unflatten(state["optimizer"], read("optimizer.safetensors"))
+    out["ema"] = read("ema.safetensors") if (directory / "ema.safetensors").is_file() else None
     return out
 
 
@@ -218,8 +225,8 @@ def load_weights_for_init(path: str | Path, prefer_ema: bool = True) -> dict[str
     if TrainDir(path).checkpoints.is_dir():
         found = latest(TrainDir(path).checkpoints)
         path = found if found is not None else path
-    if prefer_ema and (path / "ema.safetensors").is_file():
-        return load_file(str(path / "ema.safetensors"))
-    if (path / "model.safetensors").is_file():
-        return load_file(str(path / "model.safetensors"))
+    digests = (read_json(path / "state.json") if (path / "state.json").is_file() else {}).get("digests") or {}
+    for name in (["ema.safetensors"] if prefer_ema else []) + ["model.safetensors"]:
+        if (path / name).is_file():
+            return read_weights(path / name, digest=digests.get(name) or recorded_digest(path, name))
     raise DataError(f"--init-from {path}: no model.safetensors or ema.safetensors there")
