@@ -65,6 +65,17 @@ def test_ablation_table_over_conditioners(tmp_path, tiny):
     assert "| synthetic | conditioner=concat |" in (out / "ablation.md").read_text()
 
 
+def test_ablation_checks_every_variant_before_training(tmp_path, tiny):
+    """A bad value in the last variant fails at once, naming it and the valid choices; nothing is trained."""
+    config = make_config(tmp_path, tiny)
+    out = tmp_path / "abl"
+    r = CliRunner().invoke(main, ["ablate", str(config), "--over", "conditioner=none,bogus", "--out", str(out)])
+    assert r.exit_code == 2, r.output
+    assert "conditioner=bogus" in r.output and "unknown conditioner 'bogus'" in r.output, r.output
+    assert "concat" in r.output and "Traceback" not in r.output, "the valid choices, on one line"
+    assert "==" not in r.output and not out.exists() and not (tmp_path / "runs").exists(), "nothing ran"
+
+
 def test_grid_and_aggregation_by_hand():
     assert variants(parse_over(["conditioner=none,concat", "seed=1,2"])) == [
         {"conditioner": "none", "seed": "1"},

@@ -4,6 +4,10 @@ Every variant of every dataset (config file) runs with the same data, seeds and 
 they differ only in the overridden fields. All runs share one ``output_dir``, so the stages that do
 not read the overridden fields (episodes, prepared clips, the autoencoder, text-to-flow) are made
 once and reused from the cache.
+
+Before anything runs, every run's config is resolved against the registry and its plugins looked
+up (:func:`dry_check`), so a bad value in the last variant fails at once, not after the first
+variants have trained.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cogrobot.config import SLOTS, load_config
-from cogrobot.core.errors import ConfigError
+from cogrobot.core.errors import CogrobotError, ConfigError
 from cogrobot.io import write_json, write_text
 
 COLUMNS = (
@@ -62,6 +66,25 @@ def _config_for(path, variant: dict[str, str], sets: list[str], seed: int, out: 
     return load_config(path, types, [*sets, *assigns, f"seed={base.seed + seed}", f"output_dir={out}"])
 
 
+def dry_check(cfg, registry, what: str):
+    """Resolve ``cfg`` (every slot's plugin looked up, its params validated) and build its conditioner
+    sized for its generator (small); a bad value is the plugin's one-line error prefixed with ``what``."""
+    from cogrobot.assembler import Assembler
+
+    try:
+        asm = Assembler(cfg, registry)
+        _ = (asm.uses_flow, asm.trains_autoencoder)  # the questions a run asks first, answered from the classes
+        gen, cond = asm.config.generator, asm.config.conditioner
+        if gen is not None and cond is not None:
+            cls = asm.cls("generator")
+            latent_channels, context_dim = cls.conditioner_dims(cls.parse_config(gen.params))
+            registry.build(
+                "conditioner", cond.type, cond.params, latent_channels=latent_channels, context_dim=context_dim
+            )
+    except CogrobotError as exc:
+        raise type(exc)(f"{what}: {exc}") from None
+
+
 def _metric(summary: dict, key: str) -> float | None:
     value = summary.get(key)
     return float(value) if isinstance(value, (int, float)) else None
@@ -75,25 +98,30 @@ def run_ablation(
 
     out = Path(out)
     grid = variants(parse_over(over))
-    rows = []
+    jobs = []  # every run's config resolved and its plugins looked up before the first one trains
     for path in configs:
         dataset = load_config(path, sets=list(sets)).name
         for variant in grid:
             for s in range(seeds):
-                cfg = _config_for(path, variant, sets, s, out)  # validated before anything runs
+                what = f"--over {label(variant)}" + (f" ({path})" if path else "")
+                cfg = _config_for(path, variant, sets, s, out)
+                dry_check(cfg, registry, what)
                 run_dir = out / dataset / label(variant).replace("=", "-").replace(",", "_") / f"seed{s}"
-                log(f"== {dataset} | {label(variant)} | seed {s} -> {run_dir}")
-                ctx = run_experiment(cfg, run_dir, registry=registry, log=log)
-                summary = ctx.results.get("evaluate", {})
-                rows.append(
-                    {
-                        "dataset": dataset,
-                        "variant": label(variant),
-                        "seed": s,
-                        "run_dir": str(run_dir),
-                        **{k: _metric(summary, k) for k, _ in COLUMNS},
-                    }
-                )
+                jobs.append((dataset, variant, s, cfg, run_dir))
+    rows = []
+    for dataset, variant, s, cfg, run_dir in jobs:
+        log(f"== {dataset} | {label(variant)} | seed {s} -> {run_dir}")
+        ctx = run_experiment(cfg, run_dir, registry=registry, log=log)
+        summary = ctx.results.get("evaluate", {})
+        rows.append(
+            {
+                "dataset": dataset,
+                "variant": label(variant),
+                "seed": s,
+                "run_dir": str(run_dir),
+                **{k: _metric(summary, k) for k, _ in COLUMNS},
+            }
+        )
     table = aggregate(rows)
     result = {"over": over, "seeds": seeds, "runs": rows, "table": table}
     write_json(out / "ablation.json", result)
