@@ -1,6 +1,7 @@
 """`cogrobot run` end to end on synthetic episodes, and the ablation over conditioners (tiny sizes)."""
 
 import json
+import os
 
 import yaml
 from click.testing import CliRunner
@@ -49,6 +50,17 @@ def test_run_end_to_end_then_reuse(tmp_path, tiny):
     assert (run_dir / "train/flow-to-video/model/model.safetensors").is_file()
     again = CliRunner().invoke(main, ["run", "--config", str(config), "--run-dir", str(run_dir)])
     assert again.exit_code == 0 and "running" not in again.output, again.output
+    # damaged or missing outputs are not reused: the stage and the ones after it are recomputed
+    weights = run_dir / "train/flow-to-video/model/model.safetensors"
+    os.truncate(weights, weights.stat().st_size // 2)
+    (run_dir / "metrics.md").unlink()
+    fixed = CliRunner().invoke(main, ["run", "--config", str(config), "--run-dir", str(run_dir)])
+    assert fixed.exit_code == 0, fixed.output
+    assert f"[video] not reused: {weights} changed since it was made" in fixed.output, fixed.output
+    for stage in ("video", "evaluate", "report"):
+        assert f"[{stage}] done" in fixed.output, stage
+    assert "[text-to-flow] reused" in fixed.output and (run_dir / "metrics.md").is_file()
+    assert f"report: {run_dir / 'report.html'}" in fixed.output
 
 
 def test_ablation_table_over_conditioners(tmp_path, tiny):

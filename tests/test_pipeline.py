@@ -76,3 +76,62 @@ def test_killed_stage_resumes_from_last_completed(tmp_path):
     calls.clear()
     run_pipeline(cfg(tmp_path), tmp_path / "r", registry=get_registry(), stages=make_stages(calls), log=lambda m: None)
     assert calls == ["train", "score"]
+
+
+def _run(tmp_path, run_dir, calls, logs=None):
+    log = logs.append if logs is not None else (lambda m: None)
+    return run_pipeline(cfg(tmp_path), run_dir, registry=get_registry(), stages=make_stages(calls), log=log)
+
+
+@pytest.mark.parametrize(
+    "damage, why",
+    [
+        (lambda f: f.unlink(), "is missing"),
+        (lambda f: f.write_text("tr"), "changed since it was made (2 bytes, not 5)"),
+        (lambda f: f.write_text("TRAIN"), "changed since it was made (its digest differs)"),  # same size
+    ],
+)
+def test_a_stage_is_reused_only_while_its_outputs_are_intact(tmp_path, damage, why):
+    calls, logs = [], []
+    ctx = _run(tmp_path, tmp_path / "a", calls)
+    record = json.loads((tmp_path / "a/stages/train/done.json").read_text())
+    assert set(record["outputs"]) == {"stages/train/artifact.txt"}, "named inside the run: a copy checks its own"
+    artifact = ctx.outputs["train"] / "artifact.txt"
+    damage(artifact)
+    calls.clear()
+    _run(tmp_path, tmp_path / "a", calls, logs)
+    assert calls == ["train", "score"], "the damaged stage and everything after it are recomputed"
+    assert f"[train] not reused: {artifact} {why}" in logs, logs
+    assert artifact.read_text() == "train"
+    calls.clear()
+    _run(tmp_path, tmp_path / "a", calls)
+    assert calls == [], "recomputed outputs are recorded again"
+
+
+def test_a_moved_cache_is_recomputed_and_a_copied_run_checks_its_own_files(tmp_path):
+    import shutil
+
+    calls = []
+    ctx = _run(tmp_path, tmp_path / "a", calls)
+    shutil.copytree(tmp_path / "a", tmp_path / "copy")
+    (tmp_path / "copy/stages/score/artifact.txt").unlink()
+    calls.clear()
+    _run(tmp_path, tmp_path / "copy", calls)
+    assert calls == ["score"]
+    shutil.move(ctx.outputs["data"], tmp_path / "moved")
+    calls.clear()
+    _run(tmp_path, tmp_path / "a", calls)
+    assert calls == ["data", "train", "score"]
+
+
+def test_records_from_before_outputs_were_listed_are_still_reused(tmp_path):
+    calls = []
+    _run(tmp_path, tmp_path / "a", calls)
+    for name in ("train", "score"):
+        done = tmp_path / "a/stages" / name / "done.json"
+        record = json.loads(done.read_text())
+        del record["outputs"]
+        done.write_text(json.dumps(record))
+    calls.clear()
+    _run(tmp_path, tmp_path / "a", calls)
+    assert calls == []

@@ -41,7 +41,7 @@ def run(config, run_dir, force):
     if "evaluate" in ctx.results:
         click.echo(ctx.run.metrics_table.read_text(), nl=False)
     if "report" in ctx.results:
-        click.echo(f"report: {ctx.results['report']['report']} (open it in a browser)")
+        click.echo(f"report: {ctx.run.report_file} (open it in a browser)")  # this run's, also in a copied one
 
 
 @click.command()

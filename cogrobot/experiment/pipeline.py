@@ -8,12 +8,18 @@ same config only reuses, and output made by code of an older format is recompute
 A *shared* stage (episodes, prepared data, the autoencoder, text-to-flow) writes its output to
 ``<output_dir>/cache/<stage>-<key>/`` instead, so every run whose inputs are the same (the variants
 of an ablation) reuses it; the run's own ``stages/<name>/done.json`` points there.
+
+A done record also lists the files the stage made (its ``outputs``: each file's size, and the
+XXH3-128 digest of files up to :data:`DIGEST_LIMIT`). A stage is reused only while every one of
+them is still there and unchanged; otherwise the log says which file is missing or changed and the
+stage is recomputed, and so is every stage after it (their inputs were remade).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,11 +27,15 @@ from pathlib import Path
 
 from cogrobot.assembler import Assembler
 from cogrobot.config import RunConfig
+from cogrobot.data.hashing import hash_files
 from cogrobot.io import write_json
 from cogrobot.rundir import RunDir, stage_cache
 
 #: Enters every stage key: raise it when what any stage writes changes meaning, so old outputs are redone.
 FORMAT_VERSION = 2
+
+#: Outputs up to this size have their digest recorded and checked on reuse; larger ones their size.
+DIGEST_LIMIT = 64 << 20
 
 
 @dataclass
@@ -62,6 +72,11 @@ class Stage:
     fingerprint: Callable[[Assembler], str] | None = None
     #: Raise when this stage's output changes format (its old outputs are then recomputed).
     version: int = 1
+    #: The files and folders it makes, checked before reuse (None: its output folder).
+    outputs: Callable[[RunContext, Path], list[Path]] | None = None
+
+    def output_paths(self, ctx: RunContext, out: Path) -> list[Path]:
+        return self.outputs(ctx, out) if self.outputs is not None else [out]
 
 
 def stage_key(config: RunConfig, stage: Stage, upstream: str, fingerprint: str = "") -> str:
@@ -69,9 +84,65 @@ def stage_key(config: RunConfig, stage: Stage, upstream: str, fingerprint: str =
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _name(path: Path, root: Path) -> str:
+    """How a done record names an output: relative to the run directory inside it (a copied run
+    checks its own files), else absolute."""
+    path = Path(os.path.abspath(path))
+    try:
+        return str(path.relative_to(os.path.abspath(root)))
+    except ValueError:
+        return str(path)
+
+
+def _files(paths: list[Path]) -> list[Path]:
+    """The files of ``paths`` (folders walked, links to folders inside them not followed)."""
+    found = []
+    for p in paths:
+        if p.is_file():
+            found.append(p)
+        elif p.is_dir():
+            for folder, _, names in os.walk(p):
+                found += [Path(folder) / n for n in sorted(names) if (Path(folder) / n).is_file()]
+    return found
+
+
+def inventory(paths: list[Path], root: Path, skip: tuple[Path, ...] = ()) -> dict[str, dict]:
+    """``{name: {"size": n, "digest": ...}}`` of every file in ``paths`` (digest up to DIGEST_LIMIT)."""
+    out = {}
+    skipped = {os.path.abspath(p) for p in skip}
+    for f in _files(paths):
+        if os.path.abspath(f) in skipped:
+            continue
+        entry = {"size": f.stat().st_size}
+        if entry["size"] <= DIGEST_LIMIT:
+            entry["digest"] = hash_files([f], "xxh3_128")
+        out[_name(f, root)] = entry
+    return out
+
+
+def output_problem(record: dict, root: Path, declared: list[Path]) -> str | None:
+    """What is wrong with a done record's outputs (None when all are there and unchanged)."""
+    outputs = record.get("outputs")
+    if outputs is None:  # a record written before outputs were listed: its folders must still be there
+        gone = [p for p in declared if not p.exists()]
+        return f"{gone[0]} is missing" if gone else None
+    for name, entry in outputs.items():
+        path = root / name if not Path(name).is_absolute() else Path(name)
+        if not path.is_file():
+            return f"{path} is missing"
+        if path.stat().st_size != entry["size"]:
+            return f"{path} changed since it was made ({path.stat().st_size} bytes, not {entry['size']})"
+        if "digest" in entry and hash_files([path], "xxh3_128") != entry["digest"]:
+            return f"{path} changed since it was made (its digest differs)"
+    return None
+
+
 def _reusable(record_file: Path, key: str) -> dict | None:
-    """The done record in ``record_file`` when it has ``key`` and every output it lists still exists."""
-    record = json.loads(record_file.read_text()) if record_file.is_file() else {}
+    """The done record in ``record_file`` when it has ``key`` and its output folder still exists."""
+    try:
+        record = json.loads(record_file.read_text()) if record_file.is_file() else {}
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None  # a damaged record: the stage is recomputed
     if record.get("key") != key:
         return None
     if not Path(record.get("path", record_file.parent)).is_dir():
@@ -98,6 +169,7 @@ def run_pipeline(
         run.open(config, force)
         ctx = RunContext(assembler, run, log)
         keys: dict[str, str] = {}
+        ran: set[str] = set()  # stages run (not reused) this time: the stages after them run too
         previous = ""
         for stage in stages:
             if not stage.enabled(assembler):
@@ -109,16 +181,23 @@ def run_pipeline(
             done = run.done_file(stage.name)
             out = stage_cache(config.output_dir, stage.name, key) if stage.shared else done.parent
             ctx.outputs[stage.name] = out
-            for record_file in (done, out / "done.json") if not force else ():
+            upstream_ran = [a for a in after if a in ran]
+            for record_file in (done, out / "done.json") if not (force or upstream_ran) else ():
                 record = _reusable(record_file, key)
-                if record is not None:
-                    ctx.results[stage.name] = record["result"]
-                    if record_file != done:
-                        write_json(done, {**record, "path": str(out)})
-                    log(f"[{stage.name}] reused ({record['seconds']:.1f} s when it ran)")
+                if record is None:
+                    continue
+                problem = output_problem(record, run.root, stage.output_paths(ctx, out))
+                if problem:
+                    log(f"[{stage.name}] not reused: {problem}")
                     break
+                ctx.results[stage.name] = record["result"]
+                if record_file != done:
+                    write_json(done, {**record, "path": str(out)})
+                log(f"[{stage.name}] reused ({record['seconds']:.1f} s when it ran)")
+                break
             if stage.name in ctx.results:
                 continue
+            ran.add(stage.name)
             log(f"[{stage.name}] running")
             run.event(stage=stage.name, event="start")
             out.mkdir(parents=True, exist_ok=True)
@@ -126,7 +205,8 @@ def run_pipeline(
             result = stage.run(ctx, out)
             seconds = time.perf_counter() - t0
             ctx.results[stage.name] = result
-            record = {"key": key, "seconds": seconds, "result": result, "path": str(out)}
+            outputs = inventory(stage.output_paths(ctx, out), run.root, skip=(done, out / "done.json"))
+            record = {"key": key, "seconds": seconds, "result": result, "path": str(out), "outputs": outputs}
             if stage.shared:
                 write_json(out / "done.json", record)
             write_json(done, record)

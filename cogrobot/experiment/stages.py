@@ -202,6 +202,12 @@ def stage_report(ctx: RunContext, out: Path) -> dict:
     return {"report": str(path)}
 
 
+def _video_outputs(ctx: RunContext, out: Path) -> list[Path]:
+    """The video training's folder and the upstream models linked into the run (a moved cache shows)."""
+    linked = [ctx.run.training(task).model for task in ("autoencoder", "text-to-flow") if task in ctx.results]
+    return [ctx.run.training(ctx.assembler.video_task).root, *linked]
+
+
 def _has_episodes(assembler: Assembler) -> bool:
     return assembler.config.episodes.source != "simulate" or assembler.config.simulator is not None
 
@@ -230,6 +236,7 @@ def default_stages() -> list[Stage]:
             stage_build,
             reads=tuple(s for s in RunConfig.model_fields if s not in ("name", "output_dir")),
             after=(),
+            outputs=lambda ctx, out: [],
         ),
         shared(
             "episodes", stage_episodes, ("episodes", "simulator"), (), _has_episodes, fingerprint=_episodes_fingerprint
@@ -258,9 +265,24 @@ def default_stages() -> list[Stage]:
             after=("prepare", "autoencoder", "text-to-flow"),
             enabled=_trains_video,
             fingerprint=lambda assembler: _train_fingerprint(assembler.video_task, assembler.config),
+            outputs=_video_outputs,
         ),
-        Stage("evaluate", stage_evaluate, reads=("sampling", "eval"), after=("video",), enabled=_trains_video),
-        Stage("report", stage_report, reads=(), after=("evaluate",), enabled=_trains_video),
+        Stage(
+            "evaluate",
+            stage_evaluate,
+            reads=("sampling", "eval"),
+            after=("video",),
+            enabled=_trains_video,
+            outputs=lambda ctx, out: [out, ctx.run.metrics_file, ctx.run.metrics_table],
+        ),
+        Stage(
+            "report",
+            stage_report,
+            reads=(),
+            after=("evaluate",),
+            enabled=_trains_video,
+            outputs=lambda ctx, out: [ctx.run.report_file],
+        ),
     ]
 
 
