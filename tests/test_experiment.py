@@ -61,6 +61,12 @@ def test_run_end_to_end_then_reuse(tmp_path, tiny):
         assert f"[{stage}] done" in fixed.output, stage
     assert "[text-to-flow] reused" in fixed.output and (run_dir / "metrics.md").is_file()
     assert f"report: {run_dir / 'report.html'}" in fixed.output
+    # a moved cache is not "reused" through the run's dangling links: the shared stages are remade
+    os.rename(tmp_path / "runs/cache", tmp_path / "moved-cache")
+    remade = CliRunner().invoke(main, ["run", "--config", str(config), "--run-dir", str(run_dir)])
+    assert remade.exit_code == 0, remade.output
+    assert "[text-to-flow] done" in remade.output and "[video] done" in remade.output, remade.output
+    assert (run_dir / "train/text-to-flow/model/model.safetensors").is_file()
 
 
 def test_ablation_table_over_conditioners(tmp_path, tiny):
