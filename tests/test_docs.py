@@ -4,10 +4,14 @@ Blocks with ``title="path"`` are written to that path in a scratch folder; ``bas
 there line by line; a ``text`` block right after a ``bash`` block lists lines that must appear in
 its output (whitespace collapsed). ``pip install -e DIR`` is run as a real install into a scratch
 ``--target`` folder put on PYTHONPATH, so the test never changes the project's environment.
+
+The README's commands need trained runs, so only its policy example's paths are checked: ``eval`` and
+``eval-table`` read where ``train policy`` writes.
 """
 
 import os
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -54,3 +58,37 @@ def test_doc_code_blocks_run(doc, tmp_path):
             for want in filter(None, (x.strip() for x in body.splitlines())):
                 assert squash(want) in squash(last_output), f"{doc}: expected {want!r} in:\n{last_output}"
             last_output = None
+
+
+def readme_commands() -> dict[str, list[list[str]]]:
+    """``"train policy"``, ``"eval"``, ... -> the README's command lines of that subcommand, as tokens."""
+    out: dict[str, list[list[str]]] = {}
+    for lang, _, body in blocks("README.md"):
+        if lang != "bash":
+            continue
+        for line in body.splitlines():
+            tokens = shlex.split(line, comments=True)
+            if tokens[:1] != ["cogrobot"] or len(tokens) < 2:
+                continue
+            two = " ".join(tokens[1:3])
+            key = two if two in ("train policy", "policy goals") else tokens[1]
+            out.setdefault(key, []).append(tokens)
+    return out
+
+
+def option(tokens: list[str], name: str) -> str | None:
+    return tokens[tokens.index(name) + 1] if name in tokens else None
+
+
+def test_readme_policy_example_evaluates_what_it_trained():
+    from cogrobot.config import load_config
+
+    cmds = readme_commands()
+    (train,) = cmds["train policy"]
+    default = load_config()
+    run_dir = Path(option(train, "--run-dir") or Path(default.output_dir) / default.name)
+    (ev,) = cmds["eval"]
+    assert Path(option(ev, "--policy")) == run_dir, "README: `eval --policy` is not the run `train policy` wrote"
+    (table,) = cmds["eval-table"]
+    for pattern in table[2:]:
+        assert Path(pattern).parent == run_dir / "eval", f"README: `eval-table {pattern}` is not under {run_dir}/eval"
