@@ -6,7 +6,9 @@
 - ``COGROBOT_DISABLED_PLUGINS=a,b`` blocks plugin modules (entry-point names) or single components.
 - A plugin module that fails to import, has a misspelt hook (``check_pending``) or raises while
   registering is listed as ``broken`` with its error; everything else keeps working.
-- Two components of one kind with the same name is an error naming both modules.
+- A third-party component whose name is taken (by a built-in, or by a third-party plugin loaded
+  before it) is listed as ``conflicting`` with its distribution and the way out; the built-in (or the
+  first) is the one used and everything else keeps working. Two built-ins with one name is an error.
 """
 
 from __future__ import annotations
@@ -92,6 +94,8 @@ class Registry:
     disabled: frozenset[str] | None = None
     plugins: list[PluginModule] = field(default_factory=list)
     entries: dict[str, dict[str, Entry]] = field(default_factory=dict)
+    #: components not used because their name was taken (status ``conflicting``).
+    conflicts: list[Entry] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.builtins is None:
@@ -153,16 +157,32 @@ class Registry:
         iface = INTERFACES[kind]
         if not (isinstance(cls, type) and issubclass(cls, iface)):
             raise TypeError(f"{cls!r} registered as a {KIND_LABELS[kind][0]} does not subclass {iface.__name__}")
-        old = self.entries[kind].get(cls.name)
-        if old is not None:
-            raise PluginError(
-                f"{KIND_LABELS[kind][0]} '{cls.name}' is registered twice: by {old.module} "
-                f"(plugin {old.plugin.name}) and by {cls.__module__} (plugin {plugin.name})"
-            )
         entry = Entry(kind, cls.name, cls, plugin)
         if cls.name in self.disabled:
             entry.status, entry.error = "disabled", f"disabled by {DISABLE_ENV}"
+        old = self.entries[kind].get(cls.name)
+        if old is not None:
+            builtin = set(self.builtins)
+            if old.plugin.name in builtin and plugin.name in builtin:
+                raise PluginError(
+                    f"{KIND_LABELS[kind][0]} '{cls.name}' is registered twice: by {old.module} "
+                    f"(plugin {old.plugin.name}) and by {cls.__module__} (plugin {plugin.name})"
+                )
+            loser, entry = (old, entry) if plugin.name in builtin else (entry, old)  # a built-in wins, else the first
+            self._conflict(loser, entry)
         self.entries[kind][cls.name] = entry
+
+    def _conflict(self, loser: Entry, winner: Entry) -> None:
+        """List ``loser`` as conflicting with ``winner``, whose name it took, with the way out."""
+        label = KIND_LABELS[loser.kind][0]
+        p, w = loser.plugin, winner.plugin
+        loser.status = "conflicting"
+        loser.error = (
+            f"{label} '{loser.name}' of {loser.module} (plugin {p.name}, {p.distribution} {p.version}) is "
+            f"already registered by {winner.module} (plugin {w.name}, {w.distribution} {w.version}), which is "
+            f"used; {DISABLE_ENV}={p.name} drops plugin {p.name}, {DISABLE_ENV}={w.name} (all of it) uses this one"
+        )
+        self.conflicts.append(loser)
 
     # ------------------------------------------------------------------ lookup
     def names(self, kind: str, status: str = "ok") -> list[str]:
@@ -186,7 +206,12 @@ class Registry:
         return cls(cls.parse_config(params), **deps)
 
     def all_entries(self) -> list[Entry]:
-        return [e for kind in INTERFACES for _, e in sorted(self.entries[kind].items())]
+        """Every component, conflicting ones after the one used under their name."""
+        out = []
+        for kind in INTERFACES:
+            for name, e in sorted(self.entries[kind].items()):
+                out += [e, *(c for c in self.conflicts if c.kind == kind and c.name == name)]
+        return out
 
 
 _REGISTRY: Registry | None = None

@@ -80,15 +80,47 @@ def test_plugin_that_raises_while_registering_is_broken(tmp_path, monkeypatch):
     assert bad.status == "broken" and "does not subclass Simulator" in bad.error
 
 
-def test_same_name_twice_names_both_modules(tmp_path, monkeypatch):
-    monkeypatch.syspath_prepend(
-        str(make_dist(tmp_path, "cogrobot-twin", "twin", "twin_plugin", GOOD.format(name="concat")))
+def test_third_party_name_taken_is_conflicting_and_the_builtin_wins(tmp_path, monkeypatch):
+    site = make_dist(tmp_path, "cogrobot-twin", "twin", "twin_plugin", GOOD.format(name="concat"))
+    monkeypatch.syspath_prepend(str(site))
+    reg = Registry(disabled=frozenset())
+    assert reg.build("conditioner", "concat").added_channels == 4  # the built-in, not the intruder's 0
+    assert reg.entries["conditioner"]["concat"].module == "cogrobot.plugins.conditioners"
+    (twin,) = reg.conflicts
+    assert (twin.status, twin.module, twin.plugin.distribution) == ("conflicting", "twin_plugin", "cogrobot-twin")
+    assert "cogrobot.plugins.conditioners" in twin.error and f"{DISABLE_ENV}=twin" in twin.error
+    # every command keeps working; the listing shows the intruder with its distribution and the way out
+    env = {k: v for k, v in os.environ.items() if k != DISABLE_ENV}
+    env["PYTHONPATH"] = str(site)
+    out = subprocess.run([COGROBOT, "plugins", "list", "--json"], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    rows = [r for r in json.loads(out.stdout) if r["kind"] == "conditioner" and r["name"] == "concat"]
+    assert [(r["status"], r["distribution"]) for r in rows] == [("ok", "cogrobot"), ("conflicting", "cogrobot-twin")]
+    assert f"{DISABLE_ENV}=twin" in rows[1]["error"]
+    out = subprocess.run(
+        [COGROBOT, "config", "show", "--conditioner", "concat"], env=env, capture_output=True, text=True
     )
+    assert out.returncode == 0, out.stderr
+    # the way out: disabling the intruder leaves no conflict
+    assert not Registry(disabled=frozenset({"twin"})).conflicts
+
+
+def test_builtin_wins_whatever_the_hook_order(tmp_path, monkeypatch):
+    src = GOOD.format(name="concat").replace("@hookimpl\n", "@hookimpl(trylast=True)\n")  # called before built-ins
+    monkeypatch.syspath_prepend(str(make_dist(tmp_path, "cogrobot-twin", "twin", "twin3_plugin", src)))
+    reg = Registry(disabled=frozenset())
+    assert reg.entries["conditioner"]["concat"].module == "cogrobot.plugins.conditioners"
+    assert [(c.module, c.status) for c in reg.conflicts] == [("twin3_plugin", "conflicting")]
+
+
+def test_two_builtins_with_one_name_name_both_modules(tmp_path, monkeypatch):
+    (tmp_path / "twin_builtin.py").write_text(textwrap.dedent(GOOD.format(name="concat")))
+    monkeypatch.syspath_prepend(str(tmp_path))
     with pytest.raises(PluginError) as err:
-        Registry(disabled=frozenset())
+        Registry(builtins=("cogrobot.plugins.conditioners", "twin_builtin"), entry_points=False, disabled=frozenset())
     msg = str(err.value)
     assert "'concat' is registered twice" in msg
-    assert "cogrobot.plugins.conditioners" in msg and "twin_plugin" in msg
+    assert "cogrobot.plugins.conditioners" in msg and "twin_builtin" in msg
 
 
 def test_third_party_plugin_listed_with_distribution(tmp_path, monkeypatch):
