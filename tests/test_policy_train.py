@@ -135,3 +135,32 @@ def test_held_out_split_is_disjoint_and_training_stops_when_the_held_out_error_s
         json.loads(line) for line in (tmp_path / "run" / "train" / "policy" / "val.jsonl").read_text().splitlines()
     ]
     assert [r["step"] for r in curve] == [1, 2, 3] and len({r["open_loop_mse"] for r in curve}) == 1
+
+
+def test_bad_episode_files_are_skipped_and_listed_or_stop_with_strict(tmp_path, tiny):
+    """As ``data prepare`` does: a truncated HDF5 among good ones is skipped and listed; --strict stops."""
+    import os
+
+    episodes = tmp_path / "episodes"
+    for i in range(3):
+        write_episode(episodes / f"ep{i}.hdf5", synthetic_episode(8, size=16, seed=i, dim=4))
+    bad = episodes / "ep0.hdf5"  # the first file: it is also the one that sizes the policy
+    os.truncate(bad, bad.stat().st_size // 2)
+    run = tmp_path / "run"
+    args = ["train", "policy", "--episodes", str(episodes), "--run-dir", str(run), "--steps", "1"]
+    args += tiny.args("train.warmup_steps=0", policy="goal-diffusion")
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert f"skipped ep0: {bad}" in result.output
+    data = json.loads((run / "train" / "policy" / "data.json").read_text())
+    assert data["files"] == 2 and data["samples"] == 16 and data["bad_episodes"] == 1
+    assert data["bad"][0]["episode"] == "ep0" and str(bad) in data["bad"][0]["error"]
+
+    strict = CliRunner().invoke(main, [*args, "--run-dir", str(tmp_path / "strict"), "--strict"])
+    assert strict.exit_code == 2 and str(bad) in strict.output and "Traceback" not in strict.output
+    assert not (tmp_path / "strict" / "train" / "policy" / "model").exists()
+
+    for i in (1, 2):  # nothing usable: one line saying so
+        os.truncate(episodes / f"ep{i}.hdf5", 10)
+    none = CliRunner().invoke(main, [*args, "--run-dir", str(tmp_path / "none")])
+    assert none.exit_code == 2 and "no usable episode (3 bad" in none.output

@@ -99,10 +99,14 @@ for _task in TASKS:
     type=click.Path(exists=True),
     help="Episode file or folder of HDF5 episodes (e.g. from 'cogrobot sim demos').",
 )
+@click.option("--strict", is_flag=True, help="Stop at the first bad episode file instead of skipping it.")
 @_run_options
-def policy(config, episodes, run_dir, resume, init_from, steps):
-    """Train the run's goal policy (goal-diffusion or diffusion-policy) on demonstration episodes."""
+def policy(config, episodes, strict, run_dir, resume, init_from, steps):
+    """Train the run's goal policy (goal-diffusion or diffusion-policy) on demonstration episodes.
+
+    Bad episode files are skipped and listed, as 'cogrobot data prepare' does (--strict stops instead)."""
     from cogrobot.policy.train import TASK, train_policy
 
     assembler, run = _prepare(config, TASK, run_dir, steps)
-    _report(train_policy(assembler, run, episodes, resume=resume, init_from=init_from, log=click.echo))
+    result = train_policy(assembler, run, episodes, resume=resume, init_from=init_from, strict=strict, log=click.echo)
+    _report(result)

@@ -9,6 +9,9 @@ Layout of one file (T = steps, D = joint dimension)::
 
 Writes are atomic (a temp file beside the target, then rename), so a killed writer never leaves
 half an episode. Reads validate everything and raise one-line :class:`DataError` naming the file.
+
+Every command that reads episodes skips and lists the bad ones (``strict`` stops at the first):
+:class:`BadEpisodes` is that behaviour, :func:`readable_episodes` applies it to files up front.
 """
 
 from __future__ import annotations
@@ -16,7 +19,8 @@ from __future__ import annotations
 import json
 import os
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -188,6 +192,50 @@ def list_episodes(directory: str | os.PathLike) -> list[Path]:
     return sorted(
         p for p in directory.rglob("*") if p.suffix in SUFFIXES and p.is_file() and not p.name.startswith(".")
     )
+
+
+@dataclass
+class BadEpisodes:
+    """Skip and list: a bad episode (its :class:`DataError`) is listed and skipped; ``strict`` raises at the first.
+
+    ``summary()`` is ``{"bad_episodes": n, "bad": [{"episode", "error"}, ...]}``, the part of a command's
+    summary the CLI prints as "skipped ..." lines; :meth:`none_usable` the error when every episode was bad.
+    """
+
+    strict: bool = False
+    bad: list[dict[str, str]] = field(default_factory=list)
+
+    def skip(self, episode: str, error: DataError | str) -> None:
+        if self.strict:
+            raise error if isinstance(error, DataError) else DataError(str(error))
+        self.bad.append({"episode": str(episode), "error": str(error)})
+
+    def summary(self) -> dict:
+        return {"bad_episodes": len(self.bad), "bad": list(self.bad)}
+
+    def none_usable(self, source) -> DataError:
+        first = self.bad[0]["error"] if self.bad else "-"
+        return DataError(f"{source}: no usable episode ({len(self.bad)} bad; first: {first})")
+
+
+def readable_episodes(
+    paths: Sequence[str | os.PathLike], names: Sequence[str], camera: str | None, bad: BadEpisodes
+) -> list[tuple[Path, str, Episode]]:
+    """(path, name, episode without frames) of the files that read and validate, decoding no frame
+    (:func:`read_frames`); the others go to ``bad``.
+
+    Missing, truncated or corrupt files, missing keys, length mismatches and NaN/inf values are found
+    here; damaged frame bytes only when the frames are decoded.
+    """
+    out = []
+    for path, name in zip(paths, names):
+        try:
+            _, episode = read_frames(path, camera, lambda length: np.zeros(0, np.int64))
+        except DataError as exc:
+            bad.skip(name, exc)
+            continue
+        out.append((Path(path), name, episode))
+    return out
 
 
 def _short(exc: BaseException) -> str:

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from cogrobot.core.errors import DataError, choices
 from cogrobot.core.types import Episode
-from cogrobot.data.episodes import list_episodes, write_episode
+from cogrobot.data.episodes import BadEpisodes, list_episodes, write_episode
 from cogrobot.data.frames import decode_frames
 from cogrobot.data.lerobot import iter_lerobot
 
@@ -148,29 +148,20 @@ def import_episodes(
     if fmt not in FORMATS:
         raise DataError(f"unknown import format '{fmt}'; valid formats: {choices(FORMATS)}")
     out = Path(out)
-    written, bad = [], []
+    written, bad = [], BadEpisodes(strict)
     bar = tqdm(desc=f"import {fmt}", unit="episode", disable=not progress, dynamic_ncols=True)
     for name, ep in FORMATS[fmt](src, camera=camera, instruction=instruction, embodiment=embodiment):
         if isinstance(ep, DataError):
-            if strict:
-                raise ep
-            bad.append({"episode": name, "error": str(ep)})
+            bad.skip(name, ep)
         else:
             target = out / f"{name}.hdf5"
             write_episode(target, ep)
             written.append(str(target))
         bar.update()
-        bar.set_postfix(ok=len(written), bad=len(bad))
+        bar.set_postfix(ok=len(written), bad=len(bad.bad))
     bar.close()
-    if not written and not bad:
+    if not written and not bad.bad:
         raise DataError(f"{src}: no episodes found for format '{fmt}'")
     if not written:
-        raise DataError(f"{src}: no episode imported ({len(bad)} bad); first: {bad[0]['error']}")
-    return {
-        "format": fmt,
-        "out": str(out),
-        "episodes": len(written),
-        "bad_episodes": len(bad),
-        "bad": bad,
-        "files": written,
-    }
+        raise bad.none_usable(src)
+    return {"format": fmt, "out": str(out), "episodes": len(written), **bad.summary(), "files": written}

@@ -26,7 +26,7 @@ from cogrobot.core.errors import DataError
 from cogrobot.core.flow_estimator import FlowEstimator
 from cogrobot.data import store
 from cogrobot.data.clips import percentile_of_counts, split_episodes
-from cogrobot.data.episodes import list_episodes
+from cogrobot.data.episodes import BadEpisodes, list_episodes
 from cogrobot.data.flow_stage import FlowStage
 from cogrobot.data.hashing import INPUT_HASH, input_hash, json_digest
 from cogrobot.data.pool import Workers
@@ -280,10 +280,13 @@ def prepare_dataset(
     with Workers(cfg.workers, processes=not flow.gil_free) as workers:
         results = {r["name"]: r for r in workers.map(FlowStage(flow), tasks, "flow", progress, on_flow)}
         inputs = {n: results[n]["input"] for n in names}
-        bad = [{"episode": n, "error": results[n]["error"]} for n in names if "error" in results[n]]
+        bad = BadEpisodes()  # strict stopped at the first already (on_flow); the rest are listed in name order
+        for n in names:
+            if "error" in results[n]:
+                bad.skip(n, results[n]["error"])
         good = [n for n in names if "shard" in results[n]]
         if not good:
-            raise DataError(f"{episodes}: no usable episode ({len(bad)} bad; first: {bad[0]['error'] if bad else '-'})")
+            raise bad.none_usable(episodes)
         parts, filtered, max_mag = _select(cfg, good, results, split_of)
         write_tasks, counts = _allocate_splits(staging, cfg, parts, max_mag)
         written = workers.map(WriteStage(), write_tasks, "write", progress)
@@ -293,8 +296,7 @@ def prepare_dataset(
     summary = {
         "out": str(out),
         "episodes": len(names),
-        "bad_episodes": len(bad),
-        "bad": bad,
+        **bad.summary(),
         "clips": counts,
         "filtered_low_motion": filtered,
         "max_mag": max_mag,

@@ -1,7 +1,8 @@
 """``cogrobot train policy``: the run's GoalPolicy on demonstration episodes, through the generic Trainer.
 
 It reads every episode file under ``episodes`` (HDF5, ALOHA layout, e.g. from ``cogrobot sim demos``)
-with the run's ``data.camera`` and builds the policy with the episodes' action and joint sizes. The
+with the run's ``data.camera`` (bad files are skipped and listed, ``strict`` stops) and builds the
+policy with the episodes' action and joint sizes. The
 policy's ``val_fraction`` of the episodes is held out (:func:`split`: ``cogrobot.data.clips.split_episodes``
 on the episode names with ``data.seed``, the split ``cogrobot data prepare`` makes); the action/state
 normalisers are fitted on the others (saved as buffers with the weights). With held-out episodes and
@@ -19,7 +20,7 @@ model). Under ``torchrun`` every rank calls it; rank 0 writes.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -68,14 +69,20 @@ def open_loop_error(policy, dataset, samples: int = 32, seed: int = 0, batch: in
 class PolicyData:
     """The episodes of a policy training, split: what :func:`build_policy_task` trains and validates on."""
 
-    paths: list[Path]  # every episode file
+    paths: list[Path]  # every usable episode file
     names: list[str]  # their names (path below the folder, no suffix)
     held_out: list[str]  # names of the held-out episodes
     train: PolicyDataset  # the training episodes' samples (goal augmentation on)
     val: PolicyDataset | None  # the held-out episodes' samples (no augmentation), None without any
+    bad: list[dict[str, str]] = field(default_factory=list)  # skipped files: {"episode", "error"}
 
     def summary(self) -> dict[str, Any]:
-        return {"files": len(self.paths), "train_files": len(self.paths) - len(self.held_out)}
+        return {
+            "files": len(self.paths),
+            "train_files": len(self.paths) - len(self.held_out),
+            "bad_episodes": len(self.bad),
+            "bad": self.bad,
+        }
 
 
 def split(names: list[str], val_fraction: float, seed: int) -> list[str]:
@@ -107,17 +114,21 @@ def goals_record(dataset: PolicyDataset) -> dict[str, Any]:
     return record
 
 
-def build_policy_task(assembler: Assembler, episodes: str | Path):
+def build_policy_task(assembler: Assembler, episodes: str | Path, strict: bool = False):
     """(:class:`~cogrobot.train.loop.TrainTask`, training dataset, episode paths) for the run's policy on the
     episode files under ``episodes``; :func:`build_policy_training` gives the held-out part too."""
-    task, data = build_policy_training(assembler, episodes)
+    task, data = build_policy_training(assembler, episodes, strict)
     return task, data.train, data.paths
 
 
-def build_policy_training(assembler: Assembler, episodes: str | Path):
-    """(:class:`~cogrobot.train.loop.TrainTask` with its held-out validation when there is one, :class:`PolicyData`)."""
+def build_policy_training(assembler: Assembler, episodes: str | Path, strict: bool = False):
+    """(:class:`~cogrobot.train.loop.TrainTask` with its held-out validation when there is one, :class:`PolicyData`).
+
+    Bad episode files are skipped and listed in ``PolicyData.bad`` (:class:`~cogrobot.data.episodes.BadEpisodes`,
+    as ``cogrobot data prepare`` does); ``strict`` raises at the first.
+    """
     from cogrobot.core.errors import ConfigError
-    from cogrobot.data.episodes import list_episodes, read_episode
+    from cogrobot.data.episodes import BadEpisodes, list_episodes, readable_episodes
     from cogrobot.policy.data import PolicyLoaderFactory, dataset_for
     from cogrobot.policy.goals import episode_names
     from cogrobot.train.loop import TrainTask, Validation
@@ -126,12 +137,16 @@ def build_policy_training(assembler: Assembler, episodes: str | Path):
     paths = list_episodes(episodes)
     if not paths:
         raise DataError(f"{episodes}: no episode files (*.hdf5, *.h5)")
-    first = read_episode(paths[0], config.data.camera)
+    bad = BadEpisodes(strict)
+    usable = readable_episodes(paths, episode_names(paths, episodes), config.data.camera, bad)
+    if not usable:
+        raise bad.none_usable(episodes)
+    paths, names, headers = (list(column) for column in zip(*usable))
+    first = headers[0]
     try:
         policy = assembler.policy(first.action.shape[1], first.qpos.shape[1])
     except ConfigError as exc:  # a size mismatch is a property of this file
         raise DataError(f"{paths[0]}: {exc}") from None
-    names = episode_names(paths, episodes)
     held_out = split(names, policy.config.val_fraction, config.data.seed)
     out = set(held_out)
     train_idx = [i for i, n in enumerate(names) if n not in out]
@@ -153,7 +168,7 @@ def build_policy_training(assembler: Assembler, episodes: str | Path):
     if val is not None:
         validation = Validation(held_out_score(val, tcfg.eval_clips, seed), "open_loop_mse", lower_is_better=True)
     task = TrainTask(TASK, policy, policy.loss, loader, tcfg.batch_size, validation=validation)
-    return task, PolicyData(list(paths), names, held_out, dataset, val)
+    return task, PolicyData(list(paths), names, held_out, dataset, val, bad.bad)
 
 
 def held_out_score(val: PolicyDataset, samples: int, seed: int) -> Callable:
@@ -179,9 +194,11 @@ def train_policy(
     *,
     resume: bool = False,
     init_from: str | Path | None = None,
+    strict: bool = False,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Train the run's policy into ``run``'s ``train/policy``; returns the Trainer's summary."""
+    """Train the run's policy into ``run``'s ``train/policy``; returns the Trainer's summary, with the bad
+    episode files it skipped (``bad_episodes``, ``bad``; ``strict`` stops at the first instead)."""
     from cogrobot.train.loop import Trainer
     from cogrobot.train.tasks import check_resume
 
@@ -189,7 +206,7 @@ def train_policy(
     out = run.training(TASK)
     tcfg = config.train.for_task(TASK)
     check_resume(out, tcfg, resume)
-    task, data = build_policy_training(assembler, episodes)
+    task, data = build_policy_training(assembler, episodes, strict)
     dataset, paths = data.train, data.paths
     trainer = Trainer(task, tcfg, out, seed=config.seed, resume=resume, init_from=init_from, log=log)
     if trainer.is_main:
@@ -209,6 +226,8 @@ def train_policy(
                 "normalizer": {k: v.tolist() for k, v in dataset.stats().items()},
             },
         )
+    for b in data.bad:
+        log(f"[{TASK}] skipped {b['episode']}: {b['error']}")
     held = f", {len(data.held_out)} held out" if data.held_out else ""
     log(
         f"[{TASK}] {config.policy.type}: {len(paths)} episodes{held}, {len(dataset)} samples, "
@@ -217,6 +236,7 @@ def train_policy(
     if data.val is not None and not tcfg.eval_every:
         log(f"[{TASK}] train.eval_every is 0: the held-out episodes are scored only at the end")
     summary = trainer.fit()
+    summary.update(bad_episodes=len(data.bad), bad=data.bad)
     if trainer.is_main:
         final = load_policy(out.model, assembler.registry)  # the exported (EMA or best) weights, as eval uses them
         summary["open_loop_mse"] = open_loop_error(final, dataset, seed=config.seed)
