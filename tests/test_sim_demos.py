@@ -9,6 +9,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import imageio.v3 as iio
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from cogrobot.cli import main
@@ -130,3 +131,19 @@ def test_unknown_task_is_one_line_listing_the_valid_ones(tmp_path):
     )
     assert r.exit_code == 2
     assert "valid tasks: insertion, transfer-cube" in r.output and len(r.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("sim", ["aloha", "robosuite"])
+def test_a_command_that_renders_exits_without_gl_tracebacks(tmp_path, sim):
+    """Issue 16 item 6: MuJoCo's EGL renderers were freed after their context at exit ("Exception ignored")."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-c", "from cogrobot.cli import main; main()", "sim", "render", "--sim", sim]
+    cmd += ["--image-size", "32", "--out", str(tmp_path / "r.png")]
+    env = {**os.environ, "MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (tmp_path / "r.png").is_file()
+    for sign in ("Traceback", "Exception ignored"):
+        assert sign not in res.stderr and sign not in res.stdout, res.stderr[-2000:]
