@@ -1,5 +1,7 @@
 """The data CLI end to end on files written by raw h5py (not our writer): import, inspect, prepare, stats, preview."""
 
+import json
+
 import cv2
 import h5py
 import imageio.v3 as iio
@@ -11,6 +13,7 @@ from cogrobot.cli import main
 from cogrobot.data.episodes import read_episode, write_episode
 from cogrobot.data.lerobot import export_lerobot, iter_lerobot
 from cogrobot.data.synthetic import moving_square_frames, synthetic_episode
+from cogrobot.registry import get_registry
 
 T = 40
 
@@ -190,6 +193,9 @@ def test_lerobot_export_reads_back_identically(tmp_path):
     )
     code, out = _run("data", "inspect", tmp_path / "lr")
     assert code == 0 and "LeRobot v3.0" in out and "observation.images.top video[16, 16, 3]" in out
+    features = json.loads((tmp_path / "lr/meta/info.json").read_text())["features"]
+    joints = get_registry().build("embodiment", eps[0].embodiment).joint_names  # issue 16 item 16: not null
+    assert features["action"]["names"] == joints and features["observation.state"]["names"] == joints
     with pytest.raises(Exception, match="already holds a LeRobot dataset"):
         export_lerobot(tmp_path / "eps", tmp_path / "lr")
 

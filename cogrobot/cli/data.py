@@ -64,8 +64,16 @@ def import_cmd(src, fmt, out, camera, instruction, embodiment, strict):
 def export_cmd(episodes, fmt, out, camera, lossy):
     """Write EPISODES (our files) as a LeRobotDataset v3.0 folder."""
     from cogrobot.data.lerobot import export_lerobot
+    from cogrobot.registry import get_registry
 
-    s = export_lerobot(episodes, out, camera=camera, lossless=not lossy)
+    registry = get_registry()
+
+    def joint_names(embodiment: str):  # the episodes' embodiment, when a plugin of that name is installed
+        return (
+            registry.build("embodiment", embodiment).joint_names if embodiment in registry.names("embodiment") else None
+        )
+
+    s = export_lerobot(episodes, out, camera=camera, lossless=not lossy, joint_names=joint_names)
     click.echo(
         f"exported {s['episodes']} episodes ({s['frames']} frames, cameras {', '.join(s['cameras'])}) to {s['out']}"
     )

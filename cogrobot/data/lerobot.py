@@ -190,9 +190,19 @@ def _stats(x: np.ndarray, axis) -> dict:
 
 
 def export_lerobot(
-    episodes, out, camera: str | None = None, lossless: bool = True, robot_type: str | None = None
+    episodes,
+    out,
+    camera: str | None = None,
+    lossless: bool = True,
+    robot_type: str | None = None,
+    joint_names=None,
 ) -> dict:
-    """Write our episode files (a folder or a list of paths) as one LeRobot v3.0 dataset folder ``out``."""
+    """Write our episode files (a folder or a list of paths) as one LeRobot v3.0 dataset folder ``out``.
+
+    ``joint_names``: embodiment name -> its joint names (or None when unknown), e.g. from the registry's
+    embodiments; they become the ``names`` of ``action`` and ``observation.state`` when they match the
+    vectors' length (LeRobot's tools label plots and policies by them), else those stay null.
+    """
     pa, pq = _pa()
     paths = episodes if isinstance(episodes, (list, tuple)) else list_episodes(episodes)
     eps = [read_episode(p, camera=camera) for p in paths]
@@ -259,8 +269,10 @@ def export_lerobot(
         }
         s = _stats(frames[:: max(1, len(frames) // 64)].astype(np.float32) / 255.0, (0, 1, 2))
         stats[key] = {k: [[[v]] for v in vals] if k != "count" else vals for k, vals in s.items()}
+    names = joint_names(first.embodiment) if joint_names is not None and first.embodiment else None
     for key, arr in (("observation.state", state), ("action", action)):
-        features[key] = {"dtype": "float32", "shape": [arr.shape[1]], "names": None}
+        fit = names is not None and len(names) == arr.shape[1]
+        features[key] = {"dtype": "float32", "shape": [arr.shape[1]], "names": list(names) if fit else None}
     for key, dtype in (
         ("timestamp", "float32"),
         ("frame_index", "int64"),
