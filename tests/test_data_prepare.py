@@ -159,6 +159,21 @@ def test_an_empty_validation_split_is_said(tmp_path, prepared):
     assert prepared[2]["warnings"] == []  # four episodes: nothing to say
 
 
+def test_prune_removes_the_shards_of_other_settings(tmp_path):
+    """Issue 16 item 18: work/ keeps every parameter set's shards until --prune."""
+    eps = _episodes(tmp_path / "eps", n=2)
+    out = tmp_path / "out"
+    prepare_dataset(eps, out, CFG, progress=False)
+    first = {d.name for d in (out / "work").iterdir()}
+    s = prepare_dataset(eps, out, {**CFG, "size": 16}, progress=False)  # another size: new shards beside the old
+    assert "pruned" not in s and len(list((out / "work").iterdir())) == 2 * len(first)
+    again = prepare_dataset(eps, out, {**CFG, "size": 16}, progress=False, prune=True)  # reused, then pruned
+    assert again["reused"] and again["pruned"]["folders"] == len(first) and again["pruned"]["bytes"] > 0
+    kept = {d.name for d in (out / "work").iterdir()}
+    assert kept == set(read_manifest(out)["shards"]) and not kept & first
+    assert len(PreparedDataset(out, "train")) == s["clips"]["train"]  # the dataset still reads
+
+
 def test_bad_episodes_skipped_and_counted(tmp_path):
     eps = _episodes(tmp_path / "eps", n=2)
     write_episode(eps / "short.hdf5", synthetic_episode(steps=10, size=48))

@@ -144,8 +144,9 @@ def inspect_cmd(path):
 @click.option("--workers", type=int, default=None, help="Parallel workers (default 2).")
 @click.option("--camera", default=None, help="Camera to use (default: each episode's first).")
 @click.option("--strict", is_flag=True, help="Stop at the first bad episode.")
+@click.option("--prune", is_flag=True, help="Afterwards delete the shards in OUT/work of other settings or episodes.")
 @config_options
-def prepare_cmd(episodes, out, preset, size, workers, camera, strict, config):
+def prepare_cmd(episodes, out, preset, size, workers, camera, strict, prune, config):
     """Cut EPISODES into clips with flow videos under --out (reuses and resumes earlier work)."""
     from cogrobot.assembler import Assembler
     from cogrobot.data.prepare import prepare_dataset
@@ -162,13 +163,17 @@ def prepare_cmd(episodes, out, preset, size, workers, camera, strict, config):
         updates["strict"] = True
     cfg = config.data.model_validate({**config.data.model_dump(exclude_unset=True), **updates})
     flow = Assembler(config, get_registry()).flow()
-    s = prepare_dataset(episodes, out, cfg, flow)
+    s = prepare_dataset(episodes, out, cfg, flow, prune=prune)
     _bad_lines(s)
     verb = "reused" if s["reused"] else "prepared"
     click.echo(
         f"{verb} {s['out']}: clips {s['clips']}, low-motion filtered {s['filtered_low_motion']}, "
         f"bad episodes {s['bad_episodes']}, flow max_mag {s['max_mag']:.3g}px ({s['seconds']:.1f}s)"
     )
+    if "pruned" in s:
+        click.echo(
+            f"pruned {s['pruned']['folders']} shard folders ({s['pruned']['bytes'] / 1e6:.1f} MB) from {out}/work"
+        )
 
 
 @data.command("stats")

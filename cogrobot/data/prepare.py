@@ -218,8 +218,21 @@ def _split_warnings(cfg: DataConfig, parts: dict, counts: dict) -> list[str]:
     return out
 
 
+def prune_work(out: Path, keep: list[str]) -> dict:
+    """Delete the shard folders in ``out/work`` that ``keep`` (this dataset's shards) does not name."""
+    import shutil
+
+    folders, size = 0, 0
+    for d in (out / "work").iterdir() if (out / "work").is_dir() else ():
+        if d.is_dir() and d.name not in set(keep):
+            size += sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
+            shutil.rmtree(d)
+            folders += 1
+    return {"folders": folders, "bytes": size}
+
+
 def prepare_dataset(
-    episodes, out, data: DataConfig | dict | None, flow: FlowEstimator, *, progress: bool = True
+    episodes, out, data: DataConfig | dict | None, flow: FlowEstimator, *, progress: bool = True, prune: bool = False
 ) -> dict:
     """Prepare ``episodes`` (a folder, a file or a list of files) into ``out``; return the summary dict.
 
@@ -228,7 +241,8 @@ def prepare_dataset(
     shard keys and the params hash, and each worker thread uses a copy of it (see
     :class:`~cogrobot.data.flow_stage.FlowStage`). Same inputs and parameters as the existing
     manifest: nothing is recomputed (``summary["reused"]`` is True). Raises DataError only with
-    ``strict`` or when no episode at all is usable.
+    ``strict`` or when no episode at all is usable. ``prune``: afterwards delete the shards in
+    ``out/work`` of other parameter sets or episodes (``summary["pruned"]``: folders and bytes).
     """
     t0 = time.time()
     cfg = data if isinstance(data, DataConfig) else DataConfig.model_validate(data or {})
@@ -242,7 +256,12 @@ def prepare_dataset(
         algo = manifest.get("inputs_algo", "sha256")  # what it was written with (sha256 before there was a choice)
         inputs = dict(zip(names, _file_hashes(paths, cfg.workers, algo)))
         if manifest["params_hash"] == params_hash and manifest["inputs_hash"] == json_digest(inputs):
-            return {**manifest["summary"], "reused": True, "seconds": round(time.time() - t0, 3)}
+            done = {**manifest["summary"], "reused": True}
+            if prune:
+                if "shards" not in manifest:
+                    raise DataError(f"{out}: its manifest predates shard records; prepare it anew to prune")
+                done["pruned"] = prune_work(out, manifest["shards"])
+            return {**done, "seconds": round(time.time() - t0, 3)}
         if algo != INPUT_HASH:  # something to do: the new work is hashed (and its shards named) the current way
             inputs, algo = {}, INPUT_HASH
 
@@ -307,6 +326,7 @@ def prepare_dataset(
         "content_hash": content_hash,
         "warnings": _split_warnings(cfg, parts, counts),
     }
+    shards = sorted({Path(results[n]["shard"]).name for n in good})  # what this dataset reads in work/
     splits = {
         s: {
             "episodes": [p["name"] for p in parts[s]],
@@ -331,6 +351,10 @@ def prepare_dataset(
             "instructions": instructions,
             "splits": splits,
             "summary": summary,
+            "shards": shards,
         },
     )
-    return {**summary, "reused": False, "seconds": round(time.time() - t0, 3)}
+    done = {**summary, "reused": False}
+    if prune:
+        done["pruned"] = prune_work(out, shards)
+    return {**done, "seconds": round(time.time() - t0, 3)}
