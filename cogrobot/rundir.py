@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from cogrobot import __version__, runtime
-from cogrobot.config import RunConfig, read_yaml
+from cogrobot.config import RunConfig, load_config, read_yaml
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.io import read_json, write_json, write_text
 
@@ -259,7 +259,7 @@ class RunDir:
         """The ``sampling`` section its planners use: the run's own config.yaml (what ``cogrobot run`` was
         given last), else ``trained``'s (a run trained stage by stage)."""
         if self.config_file.is_file():
-            return RunConfig.model_validate(read_yaml(self.config_file, "run config")).sampling
+            return load_config(self.config_file).sampling
         return trained.sampling
 
     def load_policy(self, registry, device: str = "cpu"):

@@ -266,3 +266,11 @@ def test_flow_guided_compositing_in_the_planner(run, tiny_data):
     assert (plain.static_flow(raw.flow_video) == raw.flow_video).all()  # no compositing: the flow as it is
     sft = RunDir(run).load_video_models(get_registry(), video_model="sft")
     assert planner_of(sft, sampling=SamplingConfig(static_px=1.0)).static_px == 0.0  # no flow: plans as it is
+
+
+def test_a_bad_sampling_section_in_a_run_config_is_one_line(tmp_path):
+    """The planners read a run's config.yaml sampling section: a bad value names the file and the field."""
+    (tmp_path / "config.yaml").write_text("sampling: {static_px: -1}\n")
+    with pytest.raises(ConfigError, match=r"config.yaml: field 'sampling.static_px'") as err:
+        RunDir(tmp_path).sampling(None)
+    assert "\n" not in str(err.value)

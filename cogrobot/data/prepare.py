@@ -220,11 +220,9 @@ def _split_warnings(cfg: DataConfig, parts: dict, counts: dict) -> list[str]:
 
 def prune_work(out: Path, keep: list[str]) -> dict:
     """Delete the shard folders in ``out/work`` that ``keep`` (this dataset's shards) does not name."""
-    import shutil
-
-    folders, size = 0, 0
+    folders, size, keep = 0, 0, set(keep)
     for d in (out / "work").iterdir() if (out / "work").is_dir() else ():
-        if d.is_dir() and d.name not in set(keep):
+        if d.is_dir() and d.name not in keep:
             size += sum(f.stat().st_size for f in d.rglob("*") if f.is_file())
             shutil.rmtree(d)
             folders += 1
