@@ -147,10 +147,40 @@ def test_eval_table_from_eval_json(tmp_path):
     res = CliRunner().invoke(main, args)
     assert res.exit_code == 0, res.output
     assert "| Method | lift | cube |" in res.output
-    assert "| goal-diffusion / oracle | 75.0 ± 35.4 (3/4) | 0.0 ± 0.0 (0/4) |" in res.output
+    assert "| goal-diffusion / oracle | 75.0 ± 35.4 (3/4; 30-95) | 0.0 ± 0.0 (0/4; 0-49) |" in res.output
     assert (tmp_path / "t.md").read_text() == res.output
     bad = CliRunner().invoke(main, ["eval-table", str(tmp_path / "a"), "--label", "x", "--label", "y"])
     assert bad.exit_code != 0 and "--label given 2 times for 1 evaluations" in bad.output
+
+
+def test_eval_table_paired_difference_to_a_baseline(tmp_path):
+    from click.testing import CliRunner
+
+    from cogrobot.cli import main
+    from cogrobot.io import write_json
+
+    def summary(per_seed, first_env=100000):
+        detail = [{"seed": s, "run": r, "env_seed": first_env + 1000 * s + r} for s in range(3) for r in range(2)]
+        return {
+            "task": "lift", "planner": "p", "policy_type": "x", "per_seed": per_seed, "episodes_detail": detail,
+            "mean": float(np.mean(per_seed)), "std": float(np.std(per_seed, ddof=1)),
+            "successes": int(sum(per_seed) * 2), "episodes": 6,
+        }  # fmt: skip
+
+    write_json(tmp_path / "dp.json", summary([0.0, 0.5, 0.5]))
+    write_json(tmp_path / "ours.json", summary([0.5, 1.0, 1.0]))
+    write_json(tmp_path / "other-seeds.json", summary([1.0, 1.0, 1.0], first_env=5))
+    run = CliRunner().invoke
+    res = run(main, ["eval-table", str(tmp_path / "dp.json"), str(tmp_path / "ours.json"),
+                     "--label", "DP", "--label", "ours", "--baseline", "DP"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    # every seed +50 points: mean +50, zero spread, so the interval is the point
+    assert "| ours | +50.0 [+50.0, +50.0] |" in res.output
+    res = run(main, ["eval-table", str(tmp_path / "dp.json"), str(tmp_path / "other-seeds.json"),
+                     "--label", "DP", "--label", "o", "--baseline", "DP"])  # fmt: skip
+    assert res.exit_code == 2 and "matched initial states" in res.output
+    res = run(main, ["eval-table", str(tmp_path / "dp.json"), "--label", "DP", "--baseline", "dp"])
+    assert res.exit_code == 2 and "--baseline 'dp' is not a row; rows: DP" in res.output
 
 
 # -- cogrobot eval --workers: episodes in worker processes -----------------------------------------

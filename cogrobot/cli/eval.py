@@ -150,16 +150,26 @@ def eval_cmd(
     multiple=True,
     help="Row name for each EVAL in order (default: policy type / planner); equal labels share a row.",
 )
+@click.option(
+    "--baseline",
+    default=None,
+    metavar="LABEL",
+    help="Row to compare with: adds each other row's difference to it, paired by seed (matched initial states).",
+)
 @click.option("--out", default=None, type=click.Path(dir_okay=False), help="Also write the table to this file.")
-def eval_table(evals, labels, out):
-    """Markdown table of closed-loop success (mean ± std over seeds) from eval.json files or their folders."""
+def eval_table(evals, labels, baseline, out):
+    """Markdown table of closed-loop success from eval.json files or their folders.
+
+    Cells: mean ± std of the per-seed rates in %, successes/episodes and the pooled rate's 95% Wilson
+    interval; with --baseline, a second table of differences to that row, paired by seed.
+    """
     from cogrobot.control.closed_loop import read_eval_summary, success_table
     from cogrobot.core.errors import ConfigError
     from cogrobot.io import write_text
 
     if labels and len(labels) != len(evals):
         raise ConfigError(f"--label given {len(labels)} times for {len(evals)} evaluations; give one per EVAL or none")
-    table = success_table([read_eval_summary(e) for e in evals], list(labels) or None)
+    table = success_table([read_eval_summary(e) for e in evals], list(labels) or None, baseline)
     click.echo(table, nl=False)
     if out:
         write_text(out, table)

@@ -340,6 +340,7 @@ __all__ = [
     "collect",
     "episode_list",
     "evaluate",
+    "paired_by_seed",
     "read_eval_summary",
     "rollout",
     "success_table",
@@ -348,20 +349,89 @@ __all__ = [
 ]
 
 
-def success_table(summaries: list[dict], labels: list[str] | None = None) -> str:
+def success_table(summaries: list[dict], labels: list[str] | None = None, baseline: str | None = None) -> str:
     """A markdown table of closed-loop results (the paper's shape): one row per method, one column per task.
 
     ``summaries`` are ``eval.json`` contents; a row is named by ``labels[i]`` (default: the policy's
-    type and its planner). Cells are ``mean ± std`` of the per-seed success rates (in %), with the
-    episode count; a task a method was not run on is ``-``.
+    type and its planner). Cells are ``mean ± std`` of the per-seed success rates (in %), the episode
+    count and the 95% Wilson interval of the pooled rate; a task a method was not run on is ``-``.
+    With ``baseline`` (a row's label), a second table gives each other row's difference to it,
+    paired by seed: the mean over seeds of (rate - baseline rate) with a 95% t-interval over seeds.
+    Pairing needs matched initial states: both evaluations must have run the same simulator seeds.
     """
+    from cogrobot.core.errors import ConfigError
+
     labels = labels or [f"{s.get('policy_type', s.get('policy', '?'))} / {s.get('planner', '?')}" for s in summaries]
     tasks = list(dict.fromkeys(s.get("task", "?") for s in summaries))
-    rows: dict[str, dict[str, str]] = {}
+    rows: dict[str, dict[str, dict]] = {}
     for label, s in zip(labels, summaries):
-        cell = f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f} ({s['successes']}/{s['episodes']})"
-        rows.setdefault(label, {})[s.get("task", "?")] = cell
+        rows.setdefault(label, {})[s.get("task", "?")] = s
     lines = ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
     for label, cells in rows.items():
-        lines.append(f"| {label} | " + " | ".join(cells.get(t, "-") for t in tasks) + " |")
+        lines.append(f"| {label} | " + " | ".join(_success_cell(cells[t]) if t in cells else "-" for t in tasks) + " |")
+    if baseline is None:
+        return "\n".join(lines) + "\n"
+    if baseline not in rows:
+        raise ConfigError(f"--baseline {baseline!r} is not a row; rows: {', '.join(rows)}")
+    lines += [
+        "",
+        f"Difference to {baseline} in points, paired by seed (mean over seeds [95% t-interval]):",
+        "",
+        "| Method | " + " | ".join(tasks) + " |",
+        "|---|" + "---|" * len(tasks),
+    ]
+    for label, cells in rows.items():
+        if label == baseline:
+            continue
+        out = []
+        for t in tasks:
+            base = rows[baseline].get(t)
+            out.append("-" if t not in cells or base is None else _paired_cell(cells[t], base))
+        lines.append(f"| {label} | " + " | ".join(out) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _success_cell(s: dict) -> str:
+    lo, hi = s.get("wilson_95") or wilson_interval(s["successes"], s["episodes"])
+    counts = f"{s['successes']}/{s['episodes']}; {100 * lo:.0f}-{100 * hi:.0f}"
+    return f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f} ({counts})"
+
+
+def paired_by_seed(method: dict, base: dict) -> dict:
+    """Per-seed success-rate differences ``method - base`` summarised (mean, std, 95% t-interval over seeds).
+
+    Raises ConfigError unless both ran the same simulator seeds per seed group (matched initial states).
+    """
+    from cogrobot.core.errors import ConfigError
+    from cogrobot.eval.stats import summarize
+
+    a, b = method.get("per_seed"), base.get("per_seed")
+    if not a or not b or len(a) != len(b):
+        raise ConfigError(
+            f"paired difference needs the same number of seeds: {len(a or [])} against {len(b or [])} "
+            f"(task {method.get('task')})"
+        )
+    ea, eb = _env_seeds(method), _env_seeds(base)
+    if ea is not None and eb is not None and ea != eb:
+        raise ConfigError(
+            f"paired difference needs matched initial states, but the two evaluations of task {method.get('task')} "
+            "ran different simulator seeds (use the same --seeds, --runs and --first-env-seed)"
+        )
+    return summarize([x - y for x, y in zip(a, b)])
+
+
+def _env_seeds(s: dict) -> dict[int, list[int]] | None:
+    detail = s.get("episodes_detail")
+    if not detail:
+        return None
+    seeds: dict[int, list[int]] = {}
+    for e in detail:
+        seeds.setdefault(int(e["seed"]), []).append(int(e["env_seed"]))
+    return {k: sorted(v) for k, v in seeds.items()}
+
+
+def _paired_cell(method: dict, base: dict) -> str:
+    d = paired_by_seed(method, base)
+    if d["ci_low"] is None:
+        return f"{100 * d['mean']:+.1f} (1 seed)"
+    return f"{100 * d['mean']:+.1f} [{100 * d['ci_low']:+.1f}, {100 * d['ci_high']:+.1f}]"
