@@ -13,9 +13,10 @@ To 2, chunk 16, 10 DDIM steps):
 - chunk:    ``predict`` of one action chunk, batch 1, after 3 warm-up chunks (a policy traces its denoiser
             at its third); per step: chunk / n_action_steps; ``first chunks`` are those 3, one at a time
 - control:  ``RecedingHorizon.act`` steps/s over a stream of 96x96 observations (resize, queue, replanning)
-- train:    samples/s of loss + backward + AdamW (built as the Trainer builds it) on random tensors;
-            ``model`` is loss + backward alone; ``fused AdamW`` the step with ``AdamW(fused=True)``, which the
-            Trainer does not use (yet); ``data`` the Trainer's step fed by PolicyDataset + collate
+- train:    samples/s of loss + backward + the for-loop AdamW (the baseline Trainer's optimizer) on random
+            tensors; ``model`` is loss + backward alone; ``fused AdamW`` the step with ``AdamW(fused=True)``,
+            the Trainer's optimizer since 48ab697, so "new with fused AdamW / base" is the Trainer's
+            speed-up; ``data`` the step (for-loop AdamW) fed by PolicyDataset + collate
 - numerics: max |new - base| of one chunk predicted from the same weights, inputs and noise
 
     nice .venv/bin/python benchmarks/bench_policy.py                 # the reported figures (5 rounds, 1 thread)
@@ -130,7 +131,7 @@ def bench_one(name: str, params: dict, args, device) -> dict:
     opt.zero_grad(set_to_none=True)
     bare = timed(lambda: step(rand), args.train_repeats, sync)
     trainer_opt = opt
-    opt = torch.optim.AdamW(param_groups(policy, 0.0), lr=1e-4, fused=True)  # what a fused Trainer would give
+    opt = torch.optim.AdamW(param_groups(policy, 0.0), lr=1e-4, fused=True)  # what the Trainer builds since 48ab697
     fused = timed(lambda: step(rand), args.train_repeats, sync)
     opt = trainer_opt
     eps = [synthetic_episode(args.episode_steps, size=96, seed=i, dim=14) for i in range(4)]
