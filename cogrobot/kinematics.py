@@ -11,6 +11,9 @@ seed plus ``num_retries - 1`` random configurations drawn uniformly inside the l
 library's limit enforcement. Among the retries that converge the one closest to the seed is returned,
 so a solution does not jump to another IK branch when the seed already works. Solutions are always
 clamped to the joint limits; ``converged`` says whether both tolerances were met.
+
+``ik(..., max_iterations=k)`` is the first stage alone with at most k iterations: for callers that only
+use a solution near the seed (teleoperation's step limit), it bounds what an unreachable target costs.
 """
 
 from __future__ import annotations
@@ -79,8 +82,9 @@ class KinematicChain:
         # limit enforcement (wrap revolute joints by 2 pi, clamp, refine), which rescues more far targets.
         self._seed_solver = self._make_solver(pk, lo, hi, 1, enforce=False)
         self._solver = self._make_solver(pk, lo, hi, self.settings.num_retries, enforce=True)
+        self._local_solvers: dict[int, object] = {}  # seed-only solvers by iteration budget
 
-    def _make_solver(self, pk, lo, hi, retries: int, enforce: bool):
+    def _make_solver(self, pk, lo, hi, retries: int, enforce: bool, iterations: int | None = None):
         s = self.settings
         return pk.PseudoInverseIK(
             self.chain,
@@ -88,7 +92,7 @@ class KinematicChain:
             rot_tolerance=s.rot_tolerance,
             retry_configs=torch.zeros(retries, self.dof),  # replaced per call with per-problem initial configs
             joint_limits=torch.stack([lo, hi], dim=1),
-            max_iterations=s.max_iterations,
+            max_iterations=iterations or s.max_iterations,
             lr=s.lr,
             early_stopping_any_converged=True,
             early_stopping_no_improvement="all",
@@ -152,10 +156,11 @@ class KinematicChain:
         names = [f.name for f in self.chain._serial_frames]
         return torch.stack([frames[n].get_matrix()[:, :3, 3] for n in names], dim=1)
 
-    def ik(self, target, seed) -> tuple[torch.Tensor, torch.Tensor]:
+    def ik(self, target, seed, max_iterations: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 4, 4) target poses, (B, n) seeds -> (B, n) solutions within limits and (B,) bool converged.
 
         Where no retry converges the lowest-error retry is returned (clamped) with ``converged`` False.
+        ``max_iterations``: solve from the seed alone (no random restarts) in at most that many iterations.
         """
 
         target = _as_tensor(target)
@@ -169,9 +174,11 @@ class KinematicChain:
             raise ValueError(f"seed must be ({b}, {n}), got {tuple(seed.shape)}")
         seed = self.clamp(seed)
         # Stage 1: from the seed alone (cheap; near seeds, as in teleoperation, converge in a few steps).
-        q, ok = self._solve(self._seed_solver, target, seed[:, None], seed)
+        q, ok = self._solve(
+            self._seed_solver if max_iterations is None else self._local(max_iterations), target, seed[:, None], seed
+        )
         todo = (~ok).nonzero().flatten()
-        if len(todo) and r > 1:
+        if len(todo) and r > 1 and max_iterations is None:
             # Stage 2: the problems the seed did not solve, from the seed plus random configurations.
             rand = torch.rand(len(todo), r - 1, n, generator=self._generator)
             rand = self._sample_lo + rand * (self._sample_hi - self._sample_lo)
@@ -179,6 +186,17 @@ class KinematicChain:
             q2, ok2 = self._solve(self._solver, target[todo], init, seed[todo])
             q[todo], ok[todo] = q2, ok2
         return self.clamp(q), ok
+
+    def _local(self, iterations: int):
+        """The seed-only solver with an iteration budget (one per budget, made on first use)."""
+        if iterations < 1:
+            raise ConfigError(f"IK max_iterations must be >= 1, got {iterations}")
+        if iterations not in self._local_solvers:
+            import pytorch_kinematics as pk
+
+            lo, hi = self._sample_lo, self._sample_hi
+            self._local_solvers[iterations] = self._make_solver(pk, lo, hi, 1, enforce=False, iterations=iterations)
+        return self._local_solvers[iterations]
 
     @staticmethod
     def _solve(solver, target, init, seed) -> tuple[torch.Tensor, torch.Tensor]:
@@ -320,11 +338,13 @@ class ArmPair:
         pts = pts @ base[:3, :3].T + base[:3, 3]
         return torch.cat([pts, tcp], dim=1)
 
-    def ik(self, arm: str, target, seed) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, 4, 4) robot-frame tool targets, (B, n) seeds -> (B, n) joints within limits, (B,) converged."""
+    def ik(self, arm: str, target, seed, max_iterations: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 4, 4) robot-frame tool targets, (B, n) seeds -> (B, n) joints within limits, (B,) converged.
+
+        ``max_iterations``: see :meth:`KinematicChain.ik`."""
         chain = self.chain(arm)
         local = self._base_inv[arm] @ _as_tensor(target) @ self._tool_inv[arm]
-        return chain.ik(local, seed)
+        return chain.ik(local, seed, max_iterations)
 
 
 class Placement(ComponentConfig):
@@ -383,3 +403,6 @@ class TwoArmEmbodiment(Embodiment):
 
     def ik(self, arm, target, seed):
         return self.arms.ik(arm, target, seed)
+
+    def ik_near(self, arm, target, seed, max_iterations):
+        return self.arms.ik(arm, target, seed, max_iterations)

@@ -73,7 +73,7 @@ BAD_ROW = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0.5, 1]]
         ({"t": 0.2, "left": hand(wrist=np.full((4, 4), np.nan).tolist())}, "left wrist has NaN or infinite entries"),
         ({"t": 0.2, "left": {"wrist": EYE}}, "'left' lacks thumb_tip, index_tip"),
         ({"t": 0.2, "left": hand(thumb=(0.0, 0.0))}, "left thumb_tip must be 3 finite numbers"),
-        ({"t": 0.05, "left": hand()}, r"time 0.05 does not increase \(previous sample at 0.1\)"),
+        ({"t": 0.05, "left": hand()}, r"sample 2: 't' = 0.05 does not increase \(previous sample at 0.1\)"),
         ({"left": hand()}, "sample lacks 't'"),
         ({"t": 0.2, "head": hand()}, "unknown keys head"),
         ("[1, 2]", "each line must be a JSON object"),
@@ -92,6 +92,9 @@ def test_bad_header_and_empty_files(tmp_path):
         read_recording(write_lines(tmp_path / "a.jsonl", [{"format": "other"}]))
     with pytest.raises(DataError, match=r":1: rate_hz must be a positive number"):
         read_recording(write_lines(tmp_path / "b.jsonl", [{**HEADER, "rate_hz": 0}]))
+    for rate in ("NaN", "Infinity"):
+        with pytest.raises(DataError, match=r":1: rate_hz must be a positive number"):
+            read_recording(write_lines(tmp_path / "b.jsonl", [json.dumps(HEADER).replace("60", rate)]))
     with pytest.raises(DataError, match="no samples"):
         read_recording(write_lines(tmp_path / "c.jsonl", [HEADER]))
     with pytest.raises(DataError, match="does not exist"):
@@ -104,3 +107,33 @@ def test_rigid_problem_accepts_rotations_within_tolerance():
     assert rigid_problem(m) is None
     m[:3, :3] *= 1.01
     assert "not orthonormal" in rigid_problem(m)
+
+
+@pytest.mark.parametrize("bad", ["NaN", "Infinity", "-Infinity"])
+@pytest.mark.parametrize("index", [0, 2])
+def test_non_finite_time_refused_naming_file_sample_and_field(tmp_path, bad, index):
+    # json.loads reads NaN/Infinity; a non-finite t also slips past the "time increases" check (NaN compares false)
+    lines = [json.dumps({"t": 0.1 * i, "left": hand()}) for i in range(3)]
+    lines[index] = lines[index].replace(f'"t": {0.1 * index}', f'"t": {bad}')
+    path = write_lines(tmp_path / "rec.jsonl", [HEADER, *lines])
+    with pytest.raises(DataError, match=rf"rec\.jsonl:{index + 2}: sample {index}: 't' must be a finite number"):
+        read_recording(path)
+
+
+def test_writer_refuses_non_finite_or_non_increasing_time(tmp_path):
+    h = HandSample(np.eye(4), np.zeros(3), np.array([0.03, 0, 0]))
+    for times, message in (
+        ([0.0, float("nan")], "sample 1: 't' must be a finite number"),
+        ([0.0, 0.0], "sample 1: 't'"),
+    ):
+        rec = Recording([Sample(t, {"left": h, "right": None}) for t in times])
+        with pytest.raises(DataError, match=rf"out\.jsonl: {message}"):
+            write_recording(tmp_path / "out.jsonl", rec)
+        assert not list(tmp_path.iterdir())  # nothing written, no temp file left
+
+
+def test_non_utf8_file_is_a_one_line_error(tmp_path):
+    path = tmp_path / "rec.jsonl"
+    path.write_bytes(json.dumps(HEADER).encode() + b'\n{"t": 0.0, "left": null, "note": "caf\xe9"}\n')
+    with pytest.raises(DataError, match=r"rec\.jsonl:2: not UTF-8 text"):
+        read_recording(path)

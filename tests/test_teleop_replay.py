@@ -13,7 +13,7 @@ from cogrobot.cli import main
 from cogrobot.core import ComponentConfig, Observation, Simulator
 from cogrobot.data.episodes import read_episode
 from cogrobot.plugins.embodiment_realman import RealmanEmbodiment
-from cogrobot.teleop import TeleopConfig, replay
+from cogrobot.teleop import Retargeter, TeleopConfig, replay
 from cogrobot.teleop.synthetic import recording_from_joints, wave_trajectory
 
 
@@ -208,3 +208,81 @@ def test_cli_warns_when_an_arm_mostly_holds(tmp_path):
     args = ["teleop", "replay", str(rec), "--embodiment", "realman", "--out", str(tmp_path), "--image-size", "16"]
     res = runner.invoke(main, [*args, "--set", "max_step=0.0000001"])  # every step after engaging is refused
     assert res.exit_code == 0 and "warning: the left arm executed only 1 of 4 samples" in res.output
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b'{"t": 0, "left": null}\n{"t": 0.1, "left": null, "x": "caf\xe9"}\n', ":2: not UTF-8 text (byte 0xe9)"),
+        (b'{"t": 0, "left": null}\n{"t": NaN, "left": null}\n', ":2: sample 1: 't' must be a finite number"),
+    ],
+)
+def test_cli_reports_undecodable_file_and_non_finite_time_on_one_line(tmp_path, content, message):
+    rec = tmp_path / "bad.jsonl"
+    rec.write_bytes(content)
+    args = ["teleop", "replay", str(rec), "--embodiment", "realman", "--instruction", "x", "--out", str(tmp_path)]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 2 and f"{rec}{message}" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not list(tmp_path.glob("*.hdf5"))
+
+
+def _count_ik_iterations(monkeypatch) -> list[int]:
+    """Patch the IK solver to record, per solve, iterations x parallel retries (the work it did)."""
+    import pytorch_kinematics as pk
+
+    work, solve = [], pk.PseudoInverseIK.solve
+
+    def counting(self, target):
+        sol = solve(self, target)
+        work.append(sol.iterations * self.num_retries)
+        return sol
+
+    monkeypatch.setattr(pk.PseudoInverseIK, "solve", counting)
+    return work
+
+
+def _out_of_reach(rec, samples: slice, shift=(3.0, 0.0, 0.0)):
+    """``rec`` with both wrists of ``samples`` moved ``shift`` metres (3 m: beyond any built-in arm's reach)."""
+    from cogrobot.teleop.recording import HandSample
+
+    for s in rec.samples[samples]:
+        for arm, h in s.hands.items():
+            wrist = h.wrist.copy()
+            wrist[:3, 3] += shift
+            s.hands[arm] = HandSample(wrist, h.thumb_tip + shift, h.index_tip + shift)
+    return rec
+
+
+@pytest.mark.parametrize("budget", [None, 5])
+def test_unreachable_samples_cost_a_bounded_number_of_ik_iterations(emb, monkeypatch, budget):
+    n = 10
+    q = wave_trajectory(emb, 2 + n + 4, amplitude=0.2, seed=3)
+    rec = _out_of_reach(recording_from_joints(emb, q), slice(2, 2 + n))
+    cfg = TeleopConfig() if budget is None else TeleopConfig(ik_iterations=budget)
+    rt = Retargeter(emb, cfg)
+    rt.engage(rec.samples[0], q[0])
+    good = rt.step(rec.samples[1])
+    work = _count_ik_iterations(monkeypatch)
+    for s in rec.samples[2 : 2 + n]:
+        held = rt.step(s)
+    assert rt.stats.ik_failed == {"left": n, "right": n}
+    # each unreachable arm-sample is solved from the current joints alone within the budget
+    assert len(work) == 2 * n, f"{len(work)} IK solves, {sum(work)} iterations x retries: {work}"
+    assert sum(work) <= 2 * n * cfg.ik_iterations
+    arms = np.r_[0:7, 8:15]
+    np.testing.assert_array_equal(held[arms], good[arms])  # the arms held the last good command
+    for s in rec.samples[2 + n :]:  # the hands come back: tracking resumes from the held joints
+        rt.step(s)
+    assert rt.stats.executed == {"left": 2 + 4, "right": 2 + 4}
+
+
+def test_ik_budget_leaves_reachable_replays_unchanged(emb, monkeypatch):
+    # fast motion (0.5 s period: IK takes up to 7 iterations a sample) and slow: bounded IK == the full IK, bit for bit
+    for q in (wave_trajectory(emb, 30, amplitude=0.2, period_s=0.5, seed=1), wave_trajectory(emb, 30, seed=2)):
+        rec = recording_from_joints(emb, q)
+        bounded, stats = replay(rec, emb, instruction="x", initial_qpos=q[0])
+        with monkeypatch.context() as m:
+            m.setattr(emb, "ik_near", lambda arm, target, seed, max_iterations: emb.ik(arm, target, seed))
+            full, _ = replay(rec, emb, instruction="x", initial_qpos=q[0])
+        assert stats.executed == {"left": 30, "right": 30}
+        np.testing.assert_array_equal(bounded.action, full.action)

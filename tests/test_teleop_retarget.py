@@ -60,6 +60,9 @@ class PlanarPair(Embodiment):
     def ik(self, arm, target, seed):
         return self.arms.ik(arm, target, seed)
 
+    def ik_near(self, arm, target, seed, max_iterations):
+        return self.arms.ik(arm, target, seed, max_iterations)
+
 
 # Non-trivial device and alignment frames for both hands
 CFG = TeleopConfig(

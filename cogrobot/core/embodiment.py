@@ -47,6 +47,14 @@ class Embodiment(Component, ABC):
     def ik(self, arm: Arm, target: torch.Tensor, seed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 4, 4) target poses, (B, n) seeds -> (B, n) solutions and (B,) bool converged."""
 
+    def ik_near(
+        self, arm: Arm, target: torch.Tensor, seed: torch.Tensor, max_iterations: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`ik` for a caller that uses only a solution near the seed (teleoperation's step limit): solved
+        from the seed alone in at most ``max_iterations`` iterations, so an unreachable target costs a bounded
+        amount. Default: :meth:`ik` (unbounded); embodiments built on ``cogrobot.kinematics`` bound it."""
+        return self.ik(arm, target, seed)
+
     def clamp(self, action: np.ndarray) -> np.ndarray:
         """Clip (..., layout.dim) commands to the joint and gripper limits."""
         lo, hi = self.limits()

@@ -75,6 +75,15 @@ class TeleopConfig(BaseModel):
         description="Largest change of any arm joint (rad) allowed between consecutive commands; a larger IK "
         "solution is not executed: the arm holds and the rejection is counted.",
     )
+    ik_iterations: int = Field(
+        20,
+        ge=1,
+        description="Most IK iterations per arm and sample after the first. These solves start from the current "
+        "joints (the last good command: a warm start) with no random restarts, since only a solution within "
+        "max_step of them is executed; a reachable target converges in a few (at most 11 in the tests), an "
+        "unreachable one is given up after this many instead of about 60 from the seed plus about 40 for each "
+        "of 10 random restarts. The first sample (engage) uses the embodiment's full IK.",
+    )
     engage_steps: int = Field(
         30,
         ge=1,

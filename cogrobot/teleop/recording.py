@@ -13,6 +13,7 @@ A hand that is missing or ``null`` was not tracked in that sample.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -128,30 +129,47 @@ def parse_line(text: str) -> Sample | dict:
     return Sample(float(t), {h: _hand(obj.get(h), h) for h in HANDS})
 
 
+def time_problem(samples: list[Sample], index: int) -> str | None:
+    """Why ``samples[index].t`` is not a valid time (finite, after the previous sample's), or None."""
+    t = samples[index].t
+    if not math.isfinite(t):
+        return f"sample {index}: 't' must be a finite number of seconds, got {t}"
+    if index and t <= samples[index - 1].t:
+        return f"sample {index}: 't' = {t} does not increase (previous sample at {samples[index - 1].t})"
+    return None
+
+
 def read_recording(path: str | os.PathLike) -> Recording:
     """Read and validate a JSON-lines recording; errors are :class:`DataError` ``PATH:LINE: problem``."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"teleop recording {path} does not exist")
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise DataError(f"{path}:{line}: not UTF-8 text (byte 0x{data[exc.start]:02x}); a recording is UTF-8") from None
     header: dict[str, Any] = {}
     samples: list[Sample] = []
-    with path.open(encoding="utf-8") as f:
-        for lineno, text in enumerate(f, start=1):
-            if not text.strip():
+    # lines end at \n, \r\n or \r as in text mode (str.splitlines would also split at U+2028 inside strings)
+    for lineno, line in enumerate(text.replace("\r\n", "\n").replace("\r", "\n").split("\n"), start=1):
+        if not line.strip():
+            continue
+        try:
+            item = parse_line(line)
+            if isinstance(item, dict):
+                if samples or header:
+                    raise ValueError("the header must be the first line")
+                _check_header(item)
+                header = item
                 continue
-            try:
-                item = parse_line(text)
-                if isinstance(item, dict):
-                    if samples or header:
-                        raise ValueError("the header must be the first line")
-                    _check_header(item)
-                    header = item
-                    continue
-                if samples and item.t <= samples[-1].t:
-                    raise ValueError(f"time {item.t} does not increase (previous sample at {samples[-1].t})")
-            except ValueError as exc:
-                raise DataError(f"{path}:{lineno}: {exc}") from None
             samples.append(item)
+            problem = time_problem(samples, len(samples) - 1)
+            if problem:
+                raise ValueError(problem)
+        except ValueError as exc:
+            raise DataError(f"{path}:{lineno}: {exc}") from None
     if not samples:
         raise DataError(f"{path}: no samples")
     return Recording(samples, float(header.get("rate_hz", DEFAULT_RATE_HZ)), header)
@@ -163,7 +181,7 @@ def _check_header(obj: dict) -> None:
     if obj.get("version", VERSION) != VERSION:
         raise ValueError(f"unsupported version {obj.get('version')!r}; this reader knows version {VERSION}")
     rate = obj.get("rate_hz", DEFAULT_RATE_HZ)
-    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or rate <= 0:
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 < rate < math.inf:
         raise ValueError(f"rate_hz must be a positive number, got {rate!r}")
 
 
@@ -173,7 +191,10 @@ def write_recording(path: str | os.PathLike, recording: Recording) -> None:
 
     header = {"format": FORMAT, "version": VERSION, **recording.header, "rate_hz": recording.rate_hz}
     lines = [json.dumps(header)]
-    for s in recording.samples:
+    for i, s in enumerate(recording.samples):
+        problem = time_problem(recording.samples, i)
+        if problem:
+            raise DataError(f"{path}: {problem}")
         obj: dict[str, Any] = {"t": s.t}
         for h in HANDS:
             hand = s.hands.get(h)

@@ -4,6 +4,8 @@ Per arm and sample: the wrist pose becomes a tool target, IK seeded with the arm
 gives joints; they are executed only if IK converged and no joint moves more than ``max_step`` from
 the current joints, otherwise the arm holds the current joints and the rejection is counted. The
 "current joints" are the last command (default) or the measured joints (``reference: measured``).
+Because only a solution near them is used, every sample after the first is solved from them alone
+within ``ik_iterations`` (``Embodiment.ik_near``): a hand out of reach costs that much, not restarts.
 The thumb-index distance, normalised with the calibrated ``grip_closed``/``grip_open`` distances,
 is the gripper command in [0, 1]. An untracked hand holds its arm and gripper.
 """
@@ -79,7 +81,8 @@ class Retargeter:
         return float(np.clip((hand.pinch - c.grip_closed) / (c.grip_open - c.grip_closed), 0.0, 1.0))
 
     # -- commands -----------------------------------------------------------------------------
-    def _solve(self, sample: Sample, qpos: np.ndarray) -> dict[str, tuple[np.ndarray | None, bool]]:
+    def _solve(self, sample: Sample, qpos: np.ndarray, near: bool) -> dict[str, tuple[np.ndarray | None, bool]]:
+        """Per arm (joints, converged); ``near``: only a solution close to ``qpos`` will be used (bounded IK)."""
         out = {}
         for arm in ARMS:
             hand = sample.hands.get(arm)
@@ -88,7 +91,10 @@ class Retargeter:
                 continue
             seed = torch.as_tensor(qpos[self.slices[f"{arm}_arm"]], dtype=torch.float32)[None]
             target = torch.as_tensor(self.arm_target(arm, hand), dtype=torch.float32)[None]
-            q, ok = self.emb.ik(arm, target, seed)
+            if near:
+                q, ok = self.emb.ik_near(arm, target, seed, self.config.ik_iterations)
+            else:
+                q, ok = self.emb.ik(arm, target, seed)
             out[arm] = (q[0].numpy().astype(np.float32), bool(ok[0]))
         return out
 
@@ -113,7 +119,7 @@ class Retargeter:
     def _command(self, sample: Sample, ref: np.ndarray, step_limit: bool) -> np.ndarray:
         action = ref.copy()
         self.stats.samples += 1
-        for arm, (q, ok) in self._solve(sample, ref).items():
+        for arm, (q, ok) in self._solve(sample, ref, near=step_limit).items():
             arm_sl, grip_sl = self.slices[f"{arm}_arm"], self.slices[f"{arm}_gripper"]
             hand = sample.hands.get(arm)
             if hand is None:
