@@ -108,7 +108,7 @@ class VideoModels:
     flow: Any  # the text-to-flow generator, or None
     video: Any  # the flow-to-video or sft generator, or None
     video_task: str | None
-    normalizer: dict  # how the training data's flow videos were scaled: {mode, max_mag, gamma}
+    normalizer: dict  # how the training data's flow videos were scaled: {mode, max_mag, gamma, wheel}
     config: RunConfig  # the run config the models trained with
     sampling: Any = None  # how planners sample them: the run's config.yaml section, else the trained one
 

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
 
 #: preset -> (sample stride, frame interval); the validation split uses stride 16 for all.
 PRESETS: dict[str, tuple[int, int]] = {"rdt": (4, 2), "robomind": (4, 2), "robotwin": (1, 4), "realman": (1, 4)}
 VAL_STRIDE = 16
+#: Colour wheels of flow videos (``data.flow_wheel``; drawn by :mod:`cogrobot.data.flowviz`), the default first.
+FLOW_WHEELS = ("cogrobot", "middlebury")
 
 
 class DataConfig(BaseModel):
@@ -39,6 +41,15 @@ class DataConfig(BaseModel):
     flow_gamma: float = Field(
         0.5, gt=0, le=1, description="Saturation = (|flow| / max_mag) ** gamma; < 1 keeps small motion."
     )
+    flow_wheel: Literal[FLOW_WHEELS] = Field(
+        "cogrobot",
+        description=(
+            "Colour wheel of the flow videos: cogrobot (exactly piecewise linear, positions scaled by 55) or "
+            "middlebury (the common visualiser's: positions scaled by 54, integer entries, floored colours), so "
+            "flow videos of the common tools decode; the manifest records it and decoding always uses it "
+            "(a config lists it only when it is not the default)."
+        ),
+    )
     normalize: Literal["dataset", "clip"] = Field(
         "dataset", description="One max_mag for the whole dataset (decodable from any flow video) or one per clip."
     )
@@ -50,6 +61,15 @@ class DataConfig(BaseModel):
     )
     strict: bool = Field(False, description="Stop at the first bad episode instead of skipping and counting it.")
     seed: int = Field(0, description="Seed of the episode train/validation split.")
+
+    @model_serializer(mode="wrap")
+    def _leave_out_the_default_wheel(self, handler):
+        """``flow_wheel`` is written only when it is not the default: the configs and datasets made before
+        there was a choice keep their digests (so their runs and prepared data are reused, not redone)."""
+        data = handler(self)
+        if isinstance(data, dict) and data.get("flow_wheel") == FLOW_WHEELS[0]:
+            del data["flow_wheel"]
+        return data
 
     @model_validator(mode="after")
     def _apply_preset(self) -> DataConfig:

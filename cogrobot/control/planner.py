@@ -25,6 +25,7 @@ from cogrobot.core.errors import ConfigError
 from cogrobot.data.clips import resize_frames
 from cogrobot.data.dataset import to_uint8, to_unit
 from cogrobot.data.flowviz import keep_static, moving_mask
+from cogrobot.data.store import FlowNormalizer
 from cogrobot.rundir import RunDir, VideoModels
 
 
@@ -81,7 +82,7 @@ class VideoPlanner(Planner):
     ``steps``: DDIM steps of the video generator, ``flow_steps`` of text-to-flow (None: ``steps``).
     ``static_px`` > 0: flow-guided compositing (:func:`~cogrobot.data.flowviz.keep_static`): where the
     predicted flow moves less than ``static_px`` pixels the plan shows the observed frame, elsewhere the
-    generated one; needs the flow model and ``normalizer`` ({max_mag, gamma} of its training data).
+    generated one; needs the flow model and ``normalizer`` (its training data's normaliser dict, with the wheel).
     """
 
     def __init__(
@@ -141,16 +142,16 @@ class VideoPlanner(Planner):
         if self.static_px <= 0:
             return shown
         shown[0] = _resized(frame, shown.shape[1:3])  # the observation itself, not its decoding
-        n = self.normalizer
-        return keep_static(shown, flow_video, self.static_px, float(n["max_mag"]), float(n["gamma"]))
+        n = FlowNormalizer.from_dict(self.normalizer)
+        return keep_static(shown, flow_video, self.static_px, n.max_mag, n.gamma, wheel=n.wheel)
 
     def static_flow(self, flow_video: np.ndarray) -> np.ndarray:
         """``flow_video`` with the pixels compositing treats as static set to white (zero flow): the motion
         the composited plan shows. ``static_px`` <= 0: unchanged."""
         if self.static_px <= 0:
             return flow_video
-        n = self.normalizer
-        moving = moving_mask(flow_video, self.static_px, float(n["max_mag"]), float(n["gamma"]))
+        n = FlowNormalizer.from_dict(self.normalizer)
+        moving = moving_mask(flow_video, self.static_px, n.max_mag, n.gamma, wheel=n.wheel)
         out = flow_video.copy()
         out[1:][~moving] = 255
         return out

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cogrobot.config.data import FLOW_WHEELS
 from cogrobot.core.errors import DataError
 from cogrobot.io import read_json
 
@@ -35,30 +36,46 @@ ARRAYS = ("frames", "flow_video", "first_frame", "episode_index", "start", "inst
 
 @dataclass(frozen=True)
 class FlowNormalizer:
-    """How flow videos of a dataset were scaled: ``mode`` 'dataset' (one max_mag) or 'clip' (max_mag.npy)."""
+    """How flow videos of a dataset were drawn: ``mode`` 'dataset' (one max_mag) or 'clip' (max_mag.npy),
+    the saturation ``gamma`` and the colour ``wheel`` (see :mod:`cogrobot.data.flowviz`)."""
 
     mode: str
     max_mag: float
     gamma: float
+    wheel: str = FLOW_WHEELS[0]  # a normaliser recorded before there was a choice used the first
 
     def encode(self, flow: np.ndarray, max_mag: float | None = None) -> np.ndarray:
         """(N, H, W, 2) flow -> (N + 1, H, W, 3) uint8 flow video."""
         from cogrobot.data.flowviz import flow_to_video
 
-        return flow_to_video(flow, self.max_mag if max_mag is None else max_mag, self.gamma)
+        return flow_to_video(flow, self.max_mag if max_mag is None else max_mag, self.gamma, self.wheel)
 
     def decode(self, video, max_mag=None):
         """A flow video (numpy uint8 or torch [-1, 1], see :func:`~cogrobot.data.flowviz.video_to_flow`) -> flow."""
         from cogrobot.data.flowviz import video_to_flow
 
-        return video_to_flow(video, self.max_mag if max_mag is None else max_mag, self.gamma)
+        return video_to_flow(video, self.max_mag if max_mag is None else max_mag, self.gamma, self.wheel)
 
     def to_dict(self) -> dict:
-        return {"mode": self.mode, "max_mag": self.max_mag, "gamma": self.gamma}
+        return {"mode": self.mode, "max_mag": self.max_mag, "gamma": self.gamma, "wheel": self.wheel}
 
     @classmethod
-    def from_dict(cls, data: dict) -> FlowNormalizer:
-        return cls(data["mode"], float(data["max_mag"]), float(data["gamma"]))
+    def from_dict(cls, data: dict, source: str = "normalizer") -> FlowNormalizer:
+        """From a manifest's or data.json's ``normalizer``; ``source`` names it in the error of an unknown wheel."""
+        wheel = data.get("wheel", FLOW_WHEELS[0])
+        if wheel not in FLOW_WHEELS:
+            raise DataError(
+                f"{source}: unknown flow colour wheel '{wheel}' (normalizer.wheel); valid: {', '.join(FLOW_WHEELS)}"
+            )
+        return cls(data["mode"], float(data["max_mag"]), float(data["gamma"]), wheel)
+
+    def require_same_wheel(self, other: FlowNormalizer, what: str) -> None:
+        """Refuse to decode flow videos drawn on ``other``'s wheel with this one's (``what`` says which data)."""
+        if other.wheel != self.wheel:
+            raise DataError(
+                f"{what}: its flow videos use the '{other.wheel}' colour wheel, the model's the '{self.wheel}' one "
+                f"(data.flow_wheel; valid: {', '.join(FLOW_WHEELS)}); score it on data prepared with the same wheel"
+            )
 
 
 def read_manifest(root: str | Path) -> dict:
@@ -73,7 +90,7 @@ def read_manifest(root: str | Path) -> dict:
 
 def load_normalizer(root: str | Path) -> FlowNormalizer:
     """The flow normaliser a prepared dataset was written with, to decode generated flow videos to pixels."""
-    return FlowNormalizer.from_dict(read_manifest(root)["normalizer"])
+    return FlowNormalizer.from_dict(read_manifest(root)["normalizer"], f"{Path(root) / 'manifest.json'}")
 
 
 def open_split(root: str | Path, split: str, mmap: bool = True) -> dict[str, np.ndarray]:

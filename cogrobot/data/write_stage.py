@@ -57,7 +57,8 @@ class WriteStage(Stage):
     """Stage 2 for one episode -> {'digests': {'frames', 'flow_video'}}.
 
     ``task``: folder, shard, offset, data offsets of the split files, the shard's meta (steps, kept
-    starts, frames digest and shapes), the kept clips' indices and scales, num_frames, interval, gamma.
+    starts, frames digest and shapes), the kept clips' indices and scales, num_frames, interval, gamma and
+    the colour wheel (``wheel``, data.flow_wheel).
     """
 
     def load(self, task: dict) -> dict:
@@ -99,17 +100,20 @@ class WriteStage(Stage):
 
     def run(self, task: dict, loaded: dict, post=None) -> dict:
         """Encode the kept clips' flow videos into rows [offset, offset + n) of the split."""
-        from cogrobot.data.flowviz import encode_polar_video
+        from cogrobot.data.flowviz import DEFAULT_WHEEL, encode_polar_video
 
         path = Path(task["folder"]) / "flow_video.npy"
         mag, wheel = loaded["mag"], loaded["wheel"]
+        colours = task.get("wheel", DEFAULT_WHEEL)  # data.flow_wheel: the colour wheel (wheel.npy: the direction)
         _, fm1, s, _ = mag.shape
         video = np.empty((fm1 + 1, s, s, 3), np.uint8)
         start = task["data_offset"]["flow_video"] + task["offset"] * video.nbytes
         fd = os.open(path, os.O_WRONLY)
         try:
             for row, (j, scale) in enumerate(zip(task["keep"], task["scales"])):
-                encode_polar_video(mag[j], wheel[j], scale, task["gamma"], out=video, unit=1.0 / MAG_SCALE)
+                encode_polar_video(
+                    mag[j], wheel[j], scale, task["gamma"], out=video, unit=1.0 / MAG_SCALE, wheel=colours
+                )
                 _pwrite(fd, video, start + row * video.nbytes)
         finally:
             os.close(fd)

@@ -20,9 +20,16 @@ from cogrobot import media
 from cogrobot.core import LatentVideoGenerator
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.data.dataset import PreparedDataset, to_uint8
-from cogrobot.data.store import load_normalizer
+from cogrobot.data.store import FlowNormalizer, load_normalizer
 from cogrobot.rundir import RunDir
 from cogrobot.train.validation import clip_epe, evenly_spaced, flow_of, sample_clip
+
+
+def _data_normalizer(models, data_dir) -> FlowNormalizer:
+    """``data_dir``'s flow normaliser, which must draw flow on the wheel the models learnt (a DataError if not)."""
+    norm = load_normalizer(data_dir)
+    FlowNormalizer.from_dict(models.normalizer, "the run's training data").require_same_wheel(norm, str(data_dir))
+    return norm
 
 
 def score_video_run(
@@ -58,7 +65,7 @@ def score_video_run(
     if models.video is None:
         raise ConfigError(f"{run.root}: no video model (train/flow-to-video or train/sft) to score")
     planner = planner_of(models, steps=steps, sampling=sampling)
-    norm = load_normalizer(data_dir)
+    norm = _data_normalizer(models, data_dir)
     evaluator = VideoEvaluator(eval_config)
     keep = {k: [] for k in ("ids", "text", "gt", "gt_flow", "gen_flow", "pred")}
     for n, i in enumerate(evenly_spaced(len(val), clips)):
@@ -128,7 +135,7 @@ def score_flow_run(
     ds = PreparedDataset(data_dir, split)
     if len(ds) == 0:
         raise DataError(f"{data_dir}: split '{split}' has no clips")
-    norm = load_normalizer(data_dir)
+    norm = _data_normalizer(models, data_dir)
     picked = evenly_spaced(len(ds), clips) if clips else list(range(len(ds)))
     shown = {picked[j] for j in evenly_spaced(len(picked), preview_clips)} if preview_clips else set()
     panels = []

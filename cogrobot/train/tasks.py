@@ -29,6 +29,7 @@ import torch
 from torch.utils.data import Dataset
 
 from cogrobot.assembler import Assembler
+from cogrobot.config.data import FLOW_WHEELS
 from cogrobot.config.train import TASKS
 from cogrobot.core import LatentVideoGenerator, VideoBatch
 from cogrobot.core.errors import ConfigError
@@ -206,13 +207,19 @@ def train(
     ``init_from`` (or ``train.init_from``) starts from another run's weights instead of random ones.
     Works the same under ``torchrun`` (every rank calls it; rank 0 writes).
     """
-    from cogrobot.data.store import read_manifest
+    from cogrobot.data.store import FlowNormalizer, read_manifest
 
     config = assembler.config
     out = run.training(task)
     tcfg = config.train.for_task(task)
     check_resume(out, tcfg, resume)
     manifest = read_manifest(data_dir)
+    normalizer = FlowNormalizer.from_dict(manifest["normalizer"], f"{Path(data_dir) / 'manifest.json'}")
+    if normalizer.wheel != config.data.flow_wheel:
+        raise ConfigError(
+            f"data.flow_wheel is '{config.data.flow_wheel}' but {data_dir} was prepared with the '{normalizer.wheel}' "
+            f"colour wheel; valid: {', '.join(FLOW_WHEELS)}: set data.flow_wheel to match, or prepare the data again"
+        )
     built = build_task(task, assembler, run, data_dir)
     trainer = Trainer(built, tcfg, out, seed=config.seed, resume=resume, init_from=init_from, log=log)
     if trainer.is_main:
@@ -220,7 +227,7 @@ def train(
             config,
             {
                 "data_dir": str(Path(data_dir).resolve()),
-                "normalizer": manifest["normalizer"],
+                "normalizer": normalizer.to_dict(),  # with its wheel, so decoding uses the same one
                 "content_hash": manifest.get("content_hash"),
                 "instructions": manifest["instructions"],
             },
