@@ -15,6 +15,8 @@ export TOKENIZERS_PARALLELISM := false
 $(STAMP): pyproject.toml constraints.txt plugins_contrib/cogrobot-film/pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	@echo "installing cogrobot and its pinned dependencies into $(VENV) (log: $(VENV)/install.log)"
+	@echo "  a fresh install downloads several GB of wheels (torch with its CUDA libraries; 7.7 GB installed)"
+	@echo "  and takes about 6 minutes, silently; to watch it: tail -f $(VENV)/install.log"
 	@$(BIN)/python -m pip install -c constraints.txt -e '.[all,dev]' -e plugins_contrib/cogrobot-film \
 		> $(VENV)/install.log 2>&1 || { grep -v "is ignored" $(VENV)/install.log | tail -40; exit 1; }
 	touch $(STAMP)

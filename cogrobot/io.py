@@ -1,10 +1,13 @@
 """Atomic file writes: write to a temporary file beside the target, fsync, then rename.
 
-A crash or kill mid-write leaves the old file (or nothing), never half a file.
+A crash or kill mid-write leaves the old file (or nothing), never half a file. A full disk or quota
+(ENOSPC, EDQUOT) inside :func:`atomic_path` or :func:`disk_space` becomes a one-line
+:class:`~cogrobot.core.errors.DiskFullError` naming the path being written.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import tempfile
@@ -24,25 +27,65 @@ def _umask() -> int:
 FILE_MODE = 0o666 & ~_umask()
 
 
+#: errno values of a write that ran out of room: a full disk, an exhausted quota.
+NO_SPACE = frozenset(e for e in (errno.ENOSPC, getattr(errno, "EDQUOT", None)) if e is not None)
+
+
+def no_space(exc: BaseException, path: str | os.PathLike | None = None):
+    """A one-line DiskFullError for ``exc`` if it is an OSError of a full disk or quota, else None.
+
+    It names ``path`` (what was being written), else the error's own file name.
+    """
+    from cogrobot.core.errors import DiskFullError
+
+    if not isinstance(exc, OSError) or exc.errno not in NO_SPACE:
+        return None
+    where = path if path is not None else (exc.filename or "(a file)")
+    return DiskFullError(
+        f"{where}: {os.strerror(exc.errno).lower()}; free some space there or write elsewhere, then run the "
+        "command again (what it finished is kept)"
+    )
+
+
+@contextmanager
+def disk_space(path: str | os.PathLike) -> Iterator[None]:
+    """Raise a full disk or quota inside the block as a one-line DiskFullError naming ``path``.
+
+    For writers that cannot go through :func:`atomic_path` (a shard folder, a staging folder); they remove
+    their own temp files.
+    """
+    try:
+        yield
+    except OSError as exc:
+        err = no_space(exc, path)
+        if err is None:
+            raise
+        raise err from None
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path in the target's folder; rename it onto ``path`` if the block succeeds."""
+    """Yield a temporary path in the target's folder; rename it onto ``path`` if the block succeeds.
+
+    On any error the temporary file is removed; a full disk or quota is raised as DiskFullError naming ``path``.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with disk_space(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            yield Path(tmp)
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            os.chmod(tmp, FILE_MODE)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
 
-def write_bytes(path: str | os.PathLike, data: bytes) -> None:
+def write_bytes(path: str | os.PathLike, data: bytes | memoryview) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
 

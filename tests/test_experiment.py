@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 
 import yaml
 from click.testing import CliRunner
@@ -67,6 +68,26 @@ def test_run_end_to_end_then_reuse(tmp_path, tiny):
     assert remade.exit_code == 0, remade.output
     assert "[text-to-flow] done" in remade.output and "[video] done" in remade.output, remade.output
     assert (run_dir / "train/text-to-flow/model/model.safetensors").is_file()
+
+
+def test_run_output_and_report(tmp_path, tiny):
+    """Issue 16 item 15: 'stage k/N' lines with the elapsed time and an estimate once a training is timed."""
+    data = {**tiny.data_section(), "val_fraction": 0.5, "min_motion": 0.0}  # two of the four episodes held out
+    sampling = {"clips": 4, "steps": 2, "report_samples": 2}
+    config = make_config(tmp_path, tiny, conditioner={"type": "concat"}, data=data, sampling=sampling)
+    run_dir = tmp_path / "run"
+    r = CliRunner().invoke(main, ["run", "--config", str(config), "--run-dir", str(run_dir)], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    stages = ("build", "episodes", "prepare", "autoencoder", "text-to-flow", "video", "evaluate", "report")
+    for k, stage in enumerate(stages, 1):
+        assert f"stage {k}/8: {stage}\n[{stage}] running" in r.output, stage
+    done = dict(re.findall(r"\[([a-z-]+)\] (done in .*)", r.output))  # (a progress bar may share the line)
+    assert all(" since the run began" in done[stage] for stage in stages), done
+    assert all("of training left" not in done[stage] for stage in ("build", "episodes", "prepare")), "nothing timed"
+    assert "of training left at the measured" in done["autoencoder"] and "(4 steps)" in done["autoencoder"]
+    assert "(2 steps)" in done["text-to-flow"] and "of training left" not in done["video"]  # the last training
+    again = CliRunner().invoke(main, ["run", "--config", str(config), "--run-dir", str(run_dir)])
+    assert "stage 4/8: autoencoder\n[autoencoder] reused" in again.output, again.output
 
 
 def test_ablation_table_over_conditioners(tmp_path, tiny):

@@ -34,3 +34,19 @@ def test_read_json_errors_name_the_file(tmp_path):
         read_json(bad)
     write_json(tmp_path / "ok.json", {"b": [1, 2]})
     assert read_json(tmp_path / "ok.json") == {"b": [1, 2]}
+
+
+def test_full_disk_in_atomic_path_names_the_target_and_leaves_no_temp(tmp_path):
+    import errno
+
+    from cogrobot.core.errors import DiskFullError
+
+    target = tmp_path / "a.bin"
+    write_text(target, "old")
+    with pytest.raises(DiskFullError, match=rf"^{target}: no space left on device; free some space"):
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(b"half")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as write() raises it: no file name
+    assert target.read_text() == "old" and sorted(os.listdir(tmp_path)) == ["a.bin"]
+    with pytest.raises(PermissionError), atomic_path(target):  # other errors pass through as they are
+        raise PermissionError(errno.EACCES, "denied")

@@ -3,7 +3,8 @@ so ``--help`` stays fast.
 
 The CLI is the edge where the plugin registry is looked up (``get_registry()``) and handed down; a
 command parses its options, calls one library function and prints. Every
-:class:`~cogrobot.core.errors.CogrobotError` is printed as one line and exits 2.
+:class:`~cogrobot.core.errors.CogrobotError` is printed as one line and exits 2, and so is an
+``OSError`` of a full disk or quota (ENOSPC, EDQUOT) with the file it names.
 
 Global options (before the subcommand) set how the process uses the CPU, through
 :mod:`cogrobot.runtime`: ``--threads N`` (or ``COGROBOT_THREADS``; default: the cores other
@@ -62,6 +63,14 @@ class LazyGroup(click.Group):
         except CogrobotError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(exc.exit_code)
+        except OSError as exc:  # a full disk or quota that no writer named: still one line, with its file name
+            from cogrobot.io import no_space
+
+            err = no_space(exc)
+            if err is None:
+                raise
+            click.echo(f"error: {err}", err=True)
+            sys.exit(err.exit_code)
         finally:
             runtime.restore(saved)
 

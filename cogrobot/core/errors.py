@@ -21,6 +21,13 @@ class DataError(CogrobotError):
     """An episode or dataset file is missing, corrupt or inconsistent."""
 
 
+class DiskFullError(CogrobotError):
+    """A write ran out of disk space or quota (ENOSPC, EDQUOT); the message names the path.
+
+    Not a DataError: a full disk is not a bad episode, so no reader skips it as one.
+    """
+
+
 def choices(names) -> str:
     """Format a list of valid names for an error message."""
     names = sorted(names)

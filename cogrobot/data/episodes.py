@@ -8,7 +8,10 @@ Layout of one file (T = steps, D = joint dimension)::
     attrs: instruction (str), embodiment (str), fps (float), sim (bool, as ACT writes), extra attrs
 
 Writes are atomic (a temp file beside the target, then rename), so a killed writer never leaves
-half an episode. Reads validate everything and raise one-line :class:`DataError` naming the file.
+half an episode; the HDF5 file is built in memory and written with one plain write, because HDF5
+crashes the process (a segfault on close) when the disk fills under it: a full disk is a one-line
+error naming the file, and no temp file stays. Reads validate everything and raise one-line
+:class:`DataError` naming the file.
 
 Every command that reads episodes skips and lists the bad ones (``strict`` stops at the first):
 :class:`BadEpisodes` is that behaviour, :func:`readable_episodes` applies it to files up front.
@@ -16,6 +19,7 @@ Every command that reads episodes skips and lists the bad ones (``strict`` stops
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import zlib
@@ -28,7 +32,7 @@ import numpy as np
 from cogrobot.core.errors import DataError
 from cogrobot.core.types import Episode
 from cogrobot.data.frames import decode_frames
-from cogrobot.io import atomic_path
+from cogrobot.io import write_bytes
 
 SUFFIXES = (".hdf5", ".h5")
 #: Attributes with their own Episode field; every other attribute round-trips through ``Episode.attrs``.
@@ -42,23 +46,24 @@ def write_episode(path: str | os.PathLike, episode: Episode, compression: int = 
     path = Path(path)
     episode.validate(str(path))
     comp = {"compression": "gzip", "compression_opts": compression} if compression else {}
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["instruction"] = episode.instruction
-            f.attrs["embodiment"] = episode.embodiment
-            f.attrs["fps"] = float(episode.fps)
-            f.attrs.setdefault("sim", bool(episode.attrs.get("sim", False)))
-            for key, value in episode.attrs.items():
-                if key in _RESERVED or key == "sim":
-                    continue
-                f.attrs[key] = value if isinstance(value, (str, int, float, bool)) else json.dumps(value)
-            obs = f.create_group("observations")
-            images = obs.create_group("images")
-            for cam, frames in episode.images.items():
-                _, h, w, _ = frames.shape
-                images.create_dataset(cam, data=frames, chunks=(1, h, w, 3), **comp)
-            obs.create_dataset("qpos", data=episode.qpos.astype(np.float32), **comp)
-            f.create_dataset("action", data=episode.action.astype(np.float32), **comp)
+    image = io.BytesIO()  # the file in memory (at most the size of the compressed episode): see the module doc
+    with h5py.File(image, "w") as f:
+        f.attrs["instruction"] = episode.instruction
+        f.attrs["embodiment"] = episode.embodiment
+        f.attrs["fps"] = float(episode.fps)
+        f.attrs.setdefault("sim", bool(episode.attrs.get("sim", False)))
+        for key, value in episode.attrs.items():
+            if key in _RESERVED or key == "sim":
+                continue
+            f.attrs[key] = value if isinstance(value, (str, int, float, bool)) else json.dumps(value)
+        obs = f.create_group("observations")
+        images = obs.create_group("images")
+        for cam, frames in episode.images.items():
+            _, h, w, _ = frames.shape
+            images.create_dataset(cam, data=frames, chunks=(1, h, w, 3), **comp)
+        obs.create_dataset("qpos", data=episode.qpos.astype(np.float32), **comp)
+        f.create_dataset("action", data=episode.action.astype(np.float32), **comp)
+    write_bytes(path, image.getbuffer())
 
 
 def _attr(value):

@@ -3,8 +3,9 @@
 Hash the episode file (unless prepare already did), read the frames the clips use from one camera
 and resize them; estimate f_{0->i}; keep each clip's flow as the two things its flow video is made
 of (magnitude and colour-wheel index, :func:`~cogrobot.data.flowviz.flow_polar`), measure motion,
-sample magnitudes; save the episode's shard atomically (see :mod:`cogrobot.data.shards`). A shard
-that exists is reused as it is.
+sample magnitudes; save the episode's shard atomically (see :mod:`cogrobot.data.shards`): a failed
+write (a full disk: a one-line error naming the shard) leaves no temp folder. A shard that exists is
+reused as it is.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from cogrobot.data.shards import (
     shard_key,
     write_npy,
 )
+from cogrobot.io import disk_space
 
 #: Clips whose rows may wait for the ``post`` thread (bounds memory to a few clips).
 _IN_FLIGHT = 2
@@ -92,19 +94,40 @@ class FlowStage(Stage):
     def run(self, task: dict, loaded, post=None) -> dict:
         """Estimate the episode's clips' flow and write its shard (see :mod:`cogrobot.data.shards`).
 
-        The flow is streamed clip by clip so a long episode never sits in memory; the shard is built
-        in a temp folder and renamed into place.
+        The shard is built in a temp folder and renamed into place. On any error the temp folder is
+        removed; a full disk or quota is a one-line DiskFullError naming the shard.
+        """
+        if isinstance(loaded, dict):
+            return loaded
+        done = loaded[0]
+        shard = Path(done["shard"])
+        tmp = shard.with_name(f".{shard.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            with disk_space(shard):
+                meta, samples = self._write(task, loaded, tmp, post)
+                try:
+                    os.replace(tmp, shard)
+                except OSError:
+                    if not shard_done(shard):
+                        raise
+                    shutil.rmtree(tmp, ignore_errors=True)  # another run finished the same shard first: keep theirs
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return {**done, "reused": False, "clips": len(meta["starts"]), **_kept(task, meta, lambda: samples)}
+
+    def _write(self, task: dict, loaded, tmp: Path, post) -> tuple[dict, np.ndarray]:
+        """Write the shard's files into the new folder ``tmp``; return its meta and (N, k) magnitude samples.
+
+        The flow is streamed clip by clip so a long episode never sits in memory.
         """
         from cogrobot.data.flowviz import flow_polar
 
-        if isinstance(loaded, dict):
-            return loaded
-        done, frames, steps, ep, frames_digest = loaded
-        shard, cfg = Path(done["shard"]), task["data"]
+        _, frames, steps, ep, frames_digest = loaded
+        cfg = task["data"]
         f, s, interval = cfg["num_frames"], cfg["size"], cfg["interval"]
         starts = clip_starts(len(ep), f, interval, task["stride"])
-        tmp = shard.with_name(f".{shard.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         write_npy(tmp / "frames.npy", frames)
         motion, clip_max, samples = [], [], []
@@ -157,11 +180,7 @@ class FlowStage(Stage):
         }
         with open(tmp / "meta.json", "w") as fh:
             fh.write(json.dumps(meta))  # dumps: the C encoder in one go (dump encodes in Python, piece by piece)
-        try:
-            os.replace(tmp, shard)
-        except OSError:  # another run finished the same shard first: keep theirs
-            shutil.rmtree(tmp, ignore_errors=True)
-        return {**done, "reused": False, "clips": len(starts), **_kept(task, meta, lambda: samples)}
+        return meta, samples
 
 
 def _kept(task: dict, meta: dict, samples) -> dict:

@@ -149,17 +149,17 @@ def import_episodes(
         raise DataError(f"unknown import format '{fmt}'; valid formats: {choices(FORMATS)}")
     out = Path(out)
     written, bad = [], BadEpisodes(strict)
-    bar = tqdm(desc=f"import {fmt}", unit="episode", disable=not progress, dynamic_ncols=True)
-    for name, ep in FORMATS[fmt](src, camera=camera, instruction=instruction, embodiment=embodiment):
-        if isinstance(ep, DataError):
-            bad.skip(name, ep)
-        else:
-            target = out / f"{name}.hdf5"
-            write_episode(target, ep)
-            written.append(str(target))
-        bar.update()
-        bar.set_postfix(ok=len(written), bad=len(bad.bad))
-    bar.close()
+    # closed on an error too (a full disk, --strict), so that the error's line starts on a line of its own
+    with tqdm(desc=f"import {fmt}", unit="episode", disable=not progress, dynamic_ncols=True) as bar:
+        for name, ep in FORMATS[fmt](src, camera=camera, instruction=instruction, embodiment=embodiment):
+            if isinstance(ep, DataError):
+                bad.skip(name, ep)
+            else:
+                target = out / f"{name}.hdf5"
+                write_episode(target, ep)  # atomic; a full disk: a one-line error naming target, no temp file
+                written.append(str(target))
+            bar.update()
+            bar.set_postfix(ok=len(written), bad=len(bad.bad))
     if not written and not bad.bad:
         raise DataError(f"{src}: no episodes found for format '{fmt}'")
     if not written:

@@ -32,7 +32,7 @@ from cogrobot.data.hashing import INPUT_HASH, input_hash, json_digest
 from cogrobot.data.pool import Workers
 from cogrobot.data.shards import MAG_SCALE, SHARD_VERSION, allocate
 from cogrobot.data.write_stage import ROW_ARRAYS, WriteStage
-from cogrobot.io import write_json
+from cogrobot.io import disk_space, write_json
 
 
 def _flow_spec(flow: FlowEstimator) -> dict:
@@ -241,10 +241,33 @@ def prepare_dataset(
     manifest: nothing is recomputed (``summary["reused"]`` is True). Raises DataError only with
     ``strict`` or when no episode at all is usable. ``prune``: afterwards delete the shards in
     ``out/work`` of other parameter sets or episodes (``summary["pruned"]``: folders and bytes).
+
+    A full disk or quota is a one-line DiskFullError naming the shard or ``out``; the staging folder
+    and temp shards are removed, the finished shards and the dataset prepared before are kept.
     """
+    out = Path(out)
+    staging = out / f".staging-{os.getpid()}"
+    try:
+        with disk_space(out):
+            return _prepare(episodes, out, data, flow, staging, progress=progress, prune=prune)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)  # a failed run leaves no staging folder (its shards are kept)
+        raise
+
+
+def _prepare(
+    episodes,
+    out: Path,
+    data: DataConfig | dict | None,
+    flow: FlowEstimator,
+    staging: Path,
+    *,
+    progress: bool,
+    prune: bool,
+) -> dict:
+    """:func:`prepare_dataset`, writing the new splits into ``staging`` first."""
     t0 = time.time()
     cfg = data if isinstance(data, DataConfig) else DataConfig.model_validate(data or {})
-    out = Path(out)
     paths, names = _names(episodes)
     spec = _flow_spec(flow)
     params = {"data": cfg.model_dump(mode="json", exclude={"workers", "strict"}), "flow": spec}
@@ -293,7 +316,6 @@ def prepare_dataset(
         if cfg.strict and "error" in res:
             raise DataError(res["error"])
 
-    staging = out / f".staging-{os.getpid()}"
     with Workers(cfg.workers, processes=not flow.gil_free) as workers:
         results = {r["name"]: r for r in workers.map(FlowStage(flow), tasks, "flow", progress, on_flow)}
         inputs = {n: results[n]["input"] for n in names}

@@ -74,6 +74,8 @@ class Stage:
     version: int = 1
     #: The files and folders it makes, checked before reuse (None: its output folder).
     outputs: Callable[[RunContext, Path], list[Path]] | None = None
+    #: The training steps it runs (a training's configured ``train.steps``), for the run's time estimate.
+    steps: Callable[[Assembler], int] | None = None
 
     def output_paths(self, ctx: RunContext, out: Path) -> list[Path]:
         return self.outputs(ctx, out) if self.outputs is not None else [out]
@@ -137,6 +139,45 @@ def output_problem(record: dict, root: Path, declared: list[Path]) -> str | None
     return None
 
 
+def duration(seconds: float) -> str:
+    """``42 s``, ``7 min``, ``1 h 20 min``: a time for a person to read."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds // 3600:.0f} h {seconds % 3600 / 60:.0f} min"
+
+
+class Progress:
+    """Which stage of how many a run is on, its elapsed time, and the training time left at the measured rate.
+
+    The estimate counts the training steps of the stages still to come (:attr:`Stage.steps`) at the
+    seconds per step measured on this run's trainings so far; it says nothing until one has been timed,
+    and leaves out the stages that train nothing (evaluation takes minutes of its own on a big run).
+    """
+
+    def __init__(self, stages: list[Stage], assembler: Assembler, log: Callable[[str], None]):
+        self.names = [s.name for s in stages]
+        self.steps = {s.name: s.steps(assembler) if s.steps else 0 for s in stages}
+        self.log, self.t0 = log, time.perf_counter()
+        self.trained_seconds, self.trained_steps = 0.0, 0
+
+    def start(self, name: str) -> None:
+        self.log(f"stage {self.names.index(name) + 1}/{len(self.names)}: {name}")
+
+    def done(self, name: str, seconds: float, result: dict) -> str:
+        """What to add to the stage's 'done' line: the run's elapsed time and the estimate."""
+        if self.steps[name]:
+            self.trained_seconds += seconds
+            self.trained_steps += int(result.get("steps_this_run", self.steps[name]))  # fewer after a resume
+        text = f"{duration(time.perf_counter() - self.t0)} since the run began"
+        left = sum(self.steps[n] for n in self.names[self.names.index(name) + 1 :])
+        if left and self.trained_steps:
+            rate = self.trained_seconds / self.trained_steps
+            text += f"; about {duration(rate * left)} of training left at the measured {rate:.2g} s/step ({left} steps)"
+        return text
+
+
 def _reusable(record_file: Path, key: str) -> dict | None:
     """The done record in ``record_file`` when it has ``key`` and its output folder still exists."""
     try:
@@ -171,9 +212,10 @@ def run_pipeline(
         keys: dict[str, str] = {}
         ran: set[str] = set()  # stages run (not reused) this time: the stages after them run too
         previous = ""
-        for stage in stages:
-            if not stage.enabled(assembler):
-                continue
+        enabled = [stage for stage in stages if stage.enabled(assembler)]
+        progress = Progress(enabled, assembler, log)
+        for stage in enabled:
+            progress.start(stage.name)
             after = stage.after if stage.after is not None else ((previous,) if previous else ())
             fingerprint = stage.fingerprint(assembler) if stage.fingerprint else ""
             key = stage_key(config, stage, ",".join(keys[a] for a in after if a in keys), fingerprint)
@@ -211,5 +253,5 @@ def run_pipeline(
                 write_json(out / "done.json", record)
             write_json(done, record)
             run.event(stage=stage.name, event="done", seconds=round(seconds, 3))
-            log(f"[{stage.name}] done in {seconds:.1f} s")
+            log(f"[{stage.name}] done in {seconds:.1f} s ({progress.done(stage.name, seconds, result)})")
     return ctx

@@ -224,6 +224,11 @@ def _uses_flow(assembler: Assembler) -> bool:
     return _trains_video(assembler) and assembler.uses_flow
 
 
+def _steps(task: str, assembler: Assembler) -> int:
+    """The optimiser steps ``task`` is configured to train for."""
+    return assembler.config.train.for_task(task).steps
+
+
 def default_stages() -> list[Stage]:
     """The stages of ``cogrobot run``, in order (see the module docstring)."""
 
@@ -249,6 +254,7 @@ def default_stages() -> list[Stage]:
             ("prepare",),
             _trains_autoencoder,
             fingerprint=_autoencoder_fingerprint,
+            steps=lambda assembler: _steps("autoencoder", assembler),
         ),
         shared(
             "text-to-flow",
@@ -257,6 +263,7 @@ def default_stages() -> list[Stage]:
             ("prepare", "autoencoder"),
             _uses_flow,
             fingerprint=lambda assembler: _train_fingerprint("text-to-flow", assembler.config),
+            steps=lambda assembler: _steps("text-to-flow", assembler),
         ),
         Stage(
             "video",
@@ -266,6 +273,7 @@ def default_stages() -> list[Stage]:
             enabled=_trains_video,
             fingerprint=lambda assembler: _train_fingerprint(assembler.video_task, assembler.config),
             outputs=_video_outputs,
+            steps=lambda assembler: _steps(assembler.video_task, assembler),
         ),
         Stage(
             "evaluate",

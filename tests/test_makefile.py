@@ -1,0 +1,29 @@
+"""The Makefile's install step, read with ``make -n`` (nothing runs): what a new user sees before pip starts."""
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
+def test_install_says_how_long_it_takes_and_how_much_it_downloads(tmp_path):
+    """Issue 16 item 15: the install is silent for minutes while pip downloads; it says so before it starts,
+    and pip's output still goes to the log (``make test`` prints nothing more while it runs)."""
+    venv = tmp_path / "venv"
+    out = subprocess.run(
+        ["make", "-n", "-B", f"VENV={venv}", f"{venv}/.stamp-install"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    lines = out.splitlines()
+    pip = next(i for i, line in enumerate(lines) if "pip install" in line)
+    notice = " ".join(lines[:pip])
+    assert "several GB of wheels" in notice and "about 6 minutes" in notice, notice
+    assert f"tail -f {venv}/install.log" in notice
+    assert f"> {venv}/install.log 2>&1" in out  # pip's own output: in the log, as before
