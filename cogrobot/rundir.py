@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from cogrobot import __version__, runtime
-from cogrobot.config import RunConfig, load_config, read_yaml
+from cogrobot.config import TASKS, RunConfig, load_config, read_yaml
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.io import read_json, write_json, write_text
 
@@ -159,6 +159,14 @@ class RunDir:
 
     def training(self, task: str) -> TrainDir:
         return TrainDir(self.root / "train" / task)
+
+    def training_logs(self) -> dict[str, Path]:
+        """The loss log of every training in ``train/`` (through the links into a shared cache), by task:
+        the generator tasks in pipeline order, then any other (the policy)."""
+        folder = self.root / "train"
+        found = sorted(p.name for p in folder.iterdir() if TrainDir(p).log_file.is_file()) if folder.is_dir() else []
+        order = [t for t in TASKS if t in found] + [t for t in found if t not in TASKS]
+        return {task: self.training(task).log_file for task in order}
 
     @property
     def autoencoder_weights(self) -> Path:

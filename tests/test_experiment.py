@@ -71,7 +71,9 @@ def test_run_end_to_end_then_reuse(tmp_path, tiny):
 
 
 def test_run_output_and_report(tmp_path, tiny):
-    """Issue 16 item 15: 'stage k/N' lines with the elapsed time and an estimate once a training is timed."""
+    """Issue 16 items 14 and 15: 'stage k/N' lines with the elapsed time and an estimate once a training is timed;
+    the report's loss curves of every training (through the links into runs/cache) labelled by stage, samples
+    from more than one validation episode, and one sentence per baseline in metrics.md and the report."""
     data = {**tiny.data_section(), "val_fraction": 0.5, "min_motion": 0.0}  # two of the four episodes held out
     sampling = {"clips": 4, "steps": 2, "report_samples": 2}
     config = make_config(tmp_path, tiny, conditioner={"type": "concat"}, data=data, sampling=sampling)
@@ -88,6 +90,22 @@ def test_run_output_and_report(tmp_path, tiny):
     assert "(2 steps)" in done["text-to-flow"] and "of training left" not in done["video"]  # the last training
     again = CliRunner().invoke(main, ["run", "--config", str(config), "--run-dir", str(run_dir)])
     assert "stage 4/8: autoencoder\n[autoencoder] reused" in again.output, again.output
+    # the report: every training's loss curve, by stage
+    html = (run_dir / "report.html").read_text()
+    assert 'alt="loss curves: autoencoder, text-to-flow, flow-to-video"' in html, html[:3000]
+    assert "autoencoder (2 steps" in html and "text-to-flow (2 steps" in html and "flow-to-video (2 steps" in html
+    # samples from both validation episodes
+    evaluate = json.loads((run_dir / "stages/evaluate/done.json").read_text())["result"]
+    assert len(evaluate["ids"]) == 2 and len({i.split("@")[0] for i in evaluate["ids"]}) == 2, evaluate["ids"]
+    # one sentence per baseline, from the numbers in metrics.json
+    table = (run_dir / "metrics.md").read_text()
+    metrics = json.loads((run_dir / "metrics.json").read_text())["metrics"]
+    lo, hi = metrics["psnr_minus_still"]["ci_low"], metrics["psnr_minus_still"]["ci_high"]
+    verb = "beats" if lo > 0 else "does not beat" if hi < 0 else "ties with"  # the wording: tests/test_metrics.py
+    assert f"- Flow-guided video {verb} copying the first frame" in table, table
+    for baseline in ("predicting no motion", "the autoencoder's reconstruction", "given the ground-truth flow"):
+        assert baseline in table and baseline in html.replace("&#x27;", "'"), baseline
+    assert table in r.output  # cogrobot run prints metrics.md, the sentences included
 
 
 def test_ablation_table_over_conditioners(tmp_path, tiny):
@@ -102,6 +120,9 @@ def test_ablation_table_over_conditioners(tmp_path, tiny):
     assert [e["variant"] for e in table] == ["conditioner=none", "conditioner=concat"]
     assert table[0]["epe"] is None and table[1]["epe"]["n"] == 1, "SFT has no generated flow to score"
     assert "| synthetic | conditioner=concat |" in (out / "ablation.md").read_text()
+    (against,) = json.loads((out / "ablation.json").read_text())["against_sft"]  # issue 16 item 14: SFT when present
+    assert against.startswith("synthetic | conditioner=concat | seed 0: Flow-guided video ") and "SFT video" in against
+    assert f"- {against}" in (out / "ablation.md").read_text()
 
 
 def test_ablation_checks_every_variant_before_training(tmp_path, tiny):

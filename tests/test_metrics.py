@@ -171,3 +171,52 @@ def test_paired_differences_and_generated_frames():
     assert m["epe_minus_zero_flow"]["mean"] == pytest.approx(m["epe"]["mean"] - m["epe_zero_flow"]["mean"], abs=1e-5)
     assert m["psnr_generated"]["mean"] < m["psnr"]["mean"]  # the noisier raw frames score lower
     assert m["epe_generated"]["mean"] == pytest.approx(0.5 * 2**0.5, abs=1e-5)  # off by (0.5, 0.5) everywhere
+
+
+def test_one_plain_sentence_per_baseline():
+    """Issue 16 item 14: whether the model beats each baseline, from the paired intervals (their own entry in
+    metrics.json, else the per-clip values); 'does not beat' and 'ties' when the interval says so."""
+    from cogrobot.eval.evaluate import baseline_sentences, paired, verdict
+
+    claim = verdict("Flow-guided video", "copying the first frame", summarize([0.1, 0.16, 0.22]), "dB", "higher")
+    lo, hi = summarize([0.1, 0.16, 0.22])["ci_low"], summarize([0.1, 0.16, 0.22])["ci_high"]
+    assert (
+        claim
+        == f"Flow-guided video beats copying the first frame by 0.16 dB (paired 95% interval {lo:.2f} to {hi:.2f})."
+    )
+    worse = verdict("V", "B", {"mean": -1.2, "ci_low": -1.6, "ci_high": -0.8}, "dB", "higher")
+    assert worse == "V does not beat B: 1.20 dB worse (paired 95% interval 0.80 to 1.60)."
+    tie = verdict("V", "B", {"mean": 0.05, "ci_low": -0.1, "ci_high": 0.2}, "dB", "higher")
+    assert tie == "V ties with B: 0.05 dB better, but the paired 95% interval (-0.10 to 0.20) includes zero."
+    flow = verdict("F", "predicting no motion", {"mean": -0.12, "ci_low": -0.19, "ci_high": -0.05}, "px", "lower")
+    assert flow == "F beats predicting no motion by 0.12 px of end-point error (paired 95% interval 0.05 to 0.19)."
+    one = verdict("V", "B", {"mean": 0.3, "ci_low": None, "ci_high": None, "n": 1}, "dB", "higher")
+    assert "on its one clip" in one and "does not show that it beats it" in one
+
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(3, 4, 3, 16, 16, generator=g)
+    noisy = lambda s: (target + s * torch.randn(target.shape, generator=g)).clamp(0, 1)  # noqa: E731
+    flow_gt = torch.randn(3, 3, 16, 16, 2, generator=g)
+    ev = VideoEvaluator()
+    ev.update(
+        noisy(0.1),
+        target,
+        flow_gt * 0.5,
+        flow_gt,
+        ["a", "b", "c"],
+        pred_from_gt_flow=noisy(0.05),
+        reconstruction=noisy(0.01),
+    )
+    r = ev.result()
+    sentences = baseline_sentences(r)
+    assert [s.split(" ")[0] for s in sentences] == ["Flow-guided", "Text-to-flow's", "Flow-guided", "Flow-guided"]
+    assert "copying the first frame" in sentences[0] and "predicting no motion" in sentences[1]
+    assert sentences[2].startswith("Flow-guided video does not beat the autoencoder's reconstruction")  # its ceiling
+    assert sentences[3].startswith("Flow-guided video does not beat the same model given the ground-truth flow")
+    assert paired(r, "psnr", "psnr_still") is r["metrics"]["psnr_minus_still"]  # metrics.json's own interval
+    by_clip = [c["psnr"] - c["psnr_autoencoder"] for c in r["clips"]]
+    assert paired(r, "psnr", "psnr_autoencoder") == summarize(by_clip)
+    assert "\n- Flow-guided video" in markdown_table(r)
+    sft = {**r, "clips": [{**c, "psnr": c["psnr"] - 1.0} for c in reversed(r["clips"])]}  # 1 dB below, other order
+    (against,) = baseline_sentences(r, sft)[4:]
+    assert against.startswith("Flow-guided video beats SFT video (the same generator without flow) by 1.00 dB")

@@ -116,3 +116,34 @@ def test_docs_usage_example_runs(tmp_path, monkeypatch):
     metrics = json.loads((tmp_path / "runs" / "example" / "metrics.json").read_text())
     assert metrics["n_clips"] == 4 and metrics["metrics"]["psnr"]["mean"] > 20
     assert len(gifs((tmp_path / "runs" / "example" / "report.html").read_text())) == 2
+
+
+def test_a_runs_trainings_are_read_through_links_and_labelled_by_stage(tmp_path):
+    """Issue 16 item 14: train/autoencoder and train/text-to-flow are links into runs/cache; their curves are
+    read through them, each labelled by its training, and the samples come from more than one episode."""
+    from cogrobot.rundir import RunDir
+    from cogrobot.train.validation import spread_over_episodes
+
+    run = RunDir(tmp_path / "run")
+    for task in ("autoencoder", "text-to-flow"):
+        shared = tmp_path / "cache" / f"{task}-0123"
+        shared.mkdir(parents=True)
+        (shared / "log.jsonl").write_text("".join(json.dumps({"step": i, "loss": 1.0 / i}) + "\n" for i in (1, 2)))
+        (tmp_path / "run" / "train").mkdir(parents=True, exist_ok=True)
+        run.training(task).root.symlink_to(shared, target_is_directory=True)
+    run.training("flow-to-video").root.mkdir()
+    run.training("flow-to-video").log_file.write_text('{"step": 1, "loss": 0.5}\n')
+    run.training("policy").root.mkdir()
+    run.training("policy").log_file.write_text('{"step": 3, "loss": 0.25}\n')
+    (run.root / "train" / "latents").mkdir()  # a latent cache: no training
+    logs = run.training_logs()
+    assert list(logs) == ["autoencoder", "text-to-flow", "flow-to-video", "policy"]
+    curves, bad = read_logs(logs)
+    assert curves["text-to-flow"] == [(1.0, 1.0), (2.0, 0.5)] and curves["policy"] == [(3.0, 0.25)] and bad == 0
+    page = write_report(run.report_file, "name: x\n", logs, None, []).read_text()
+    assert 'alt="loss curves: autoencoder, text-to-flow, flow-to-video, policy"' in page
+    assert "autoencoder (2 steps, last loss 0.5)" in page
+    episode_of = [0, 0, 0, 0, 1, 1, 2]
+    assert spread_over_episodes([0, 2, 3, 5, 6], episode_of, 2) == [0, 5]  # not 0 and 2, both of episode 0
+    assert spread_over_episodes([0, 2, 3, 5, 6], episode_of, 4) == [0, 2, 5, 6]
+    assert spread_over_episodes([0, 1], episode_of, 5) == [0, 1] and spread_over_episodes([0, 1], episode_of, 0) == []

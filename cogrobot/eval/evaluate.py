@@ -277,11 +277,101 @@ def table_rows(result: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+def paired(result: dict[str, Any], metric: str, baseline: str, other: dict[str, Any] | None = None):
+    """The per-clip difference ``metric - baseline`` summarised (mean, ci_low, ci_high, n), or None.
+
+    Its own entry in ``result`` when it has one (:data:`PAIRED`), else from the per-clip values of
+    ``result`` (or, with ``other``, ``result``'s metric against ``other``'s baseline on the clips both
+    scored, matched by id); None when a value is missing.
+    """
+    name = next((k for k, pair in PAIRED.items() if pair == (metric, baseline)), None)
+    if other is None and name and result["metrics"].get(name, {}).get("available"):
+        return result["metrics"][name]
+    base = {c["id"]: c.get(baseline) for c in (other or result)["clips"]}
+    diffs = [
+        c.get(metric) - base[c["id"]]
+        for c in result["clips"]
+        if c.get(metric) is not None and base.get(c["id"]) is not None
+    ]
+    if not diffs or len(diffs) < len(result["clips"]):
+        return None
+    return summarize(diffs)
+
+
+#: The baselines a video run is compared with: (its metric, the baseline's, what the baseline is).
+BASELINES = (
+    ("psnr", "psnr_still", "copying the first frame"),
+    ("epe", "epe_zero_flow", "predicting no motion"),
+    ("psnr", "psnr_autoencoder", "the autoencoder's reconstruction of the true clip (the ceiling)"),
+    ("psnr", "psnr_gt_flow", "the same model given the ground-truth flow"),
+)
+
+
+def verdict(subject: str, baseline: str, diff: dict[str, Any], unit: str, better: str) -> str:
+    """One plain sentence: does ``subject`` beat ``baseline``, from the paired difference ``diff``?
+
+    It beats the baseline when the paired 95% interval of the difference lies on the metric's better
+    side of zero, does not when it lies on the worse side, and ties when it holds zero.
+    """
+    sign = 1 if better == "higher" else -1
+    gain, lo, hi = sign * diff["mean"], diff.get("ci_low"), diff.get("ci_high")
+    error = unit == "px"  # an end-point error: less is better
+
+    def amount(x: float, good: bool) -> str:
+        if error:
+            return f"{x:.2f} px {'less' if good else 'more'} end-point error"
+        return f"{x:.2f} {unit} {'better' if good else 'worse'}"
+
+    if lo is None:
+        return (
+            f"{subject}: {amount(abs(gain), gain > 0)} than {baseline} on its one clip; one clip gives no "
+            "interval, so this does not show that it beats it."
+        )
+    lo, hi = sorted((sign * lo, sign * hi))  # the interval of the gain
+    if lo > 0:
+        by = f"{gain:.2f} px of end-point error" if error else f"{gain:.2f} {unit}"
+        return f"{subject} beats {baseline} by {by} (paired 95% interval {lo:.2f} to {hi:.2f})."
+    if hi < 0:
+        return (
+            f"{subject} does not beat {baseline}: {amount(-gain, False)} (paired 95% interval {-hi:.2f} to {-lo:.2f})."
+        )
+    a, b = (lo, hi) if gain >= 0 else (-hi, -lo)
+    interval = f"the paired 95% interval ({a:.2f} to {b:.2f}) includes zero"
+    return f"{subject} ties with {baseline}: {amount(abs(gain), gain >= 0)}, but {interval}."
+
+
+def baseline_sentences(result: dict[str, Any], sft: dict[str, Any] | None = None) -> list[str]:
+    """One sentence per baseline with numbers in ``result`` (still frame, zero flow, autoencoder ceiling,
+    ground-truth flow), and against ``sft`` (an SFT run's result on the same clips) when given."""
+
+    def available(res: dict[str, Any], name: str) -> bool:  # an older metrics.json may lack a metric
+        return bool(res["metrics"].get(name, {}).get("available"))
+
+    m = result["metrics"]
+    video = "Flow-guided video" if available(result, "psnr_gt_flow") or available(result, "epe") else "SFT video"
+    out = []
+    comparisons = [(metric, base, what, None) for metric, base, what in BASELINES]
+    if sft is not None:
+        comparisons.append(("psnr", "psnr", "SFT video (the same generator without flow)", sft))
+    for metric, base, what, other in comparisons:
+        if not available(result, metric) or not available(other or result, base):
+            continue
+        diff = paired(result, metric, base, other)
+        if diff is not None:
+            subject = "Text-to-flow's flow" if metric == "epe" else video
+            out.append(verdict(subject, what, diff, m[metric]["unit"], m[metric]["better"]))
+    return out
+
+
 def markdown_table(result: dict[str, Any]) -> str:
-    """The metric table as GitHub markdown, with the CI method and scored frames underneath."""
+    """The metric table as GitHub markdown, with the CI method and scored frames underneath, then one
+    sentence per baseline (:func:`baseline_sentences`)."""
     lines = ["| Metric | Mean ± std | 95% CI | n | Note |", "|---|---|---|---|---|"]
     lines += ["| " + " | ".join(r) + " |" for r in table_rows(result)]
     lines += ["", f"CI: {result['ci_method']}. Scored: {result['scored_frames']}."]
+    sentences = baseline_sentences(result)
+    if sentences:
+        lines += ["", *(f"- {line}" for line in sentences)]
     return "\n".join(lines) + "\n"
 
 

@@ -1,8 +1,9 @@
 """``report.html``: one self-contained page per run that opens from disk with no network.
 
-Sections: the metric table (with per-clip values), loss curves (matplotlib, from the run's JSONL
-logs), side-by-side animations per validation sample (ground truth | ground-truth flow | generated
-flow | predicted video), optional policy rollouts (issue 7: any list of :class:`Animation`) and the
+Sections: one sentence per baseline saying whether the model beats it, the metric table (with per-clip
+values), loss curves (matplotlib, from the JSONL logs of every training, one panel per stage),
+side-by-side animations per validation sample (ground truth | ground-truth flow | generated flow |
+predicted video), optional policy rollouts (issue 7: any list of :class:`Animation`) and the
 config YAML. Every image is an embedded ``data:`` URI (PNG plots, animated GIFs); the page has no
 scripts and no external links.
 """
@@ -14,13 +15,13 @@ import datetime as dt
 import html
 import io
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from cogrobot.eval.animate import Animation, side_by_side
-from cogrobot.eval.evaluate import PER_CLIP, table_rows
+from cogrobot.eval.evaluate import PER_CLIP, baseline_sentences, table_rows
 from cogrobot.io import write_text
 from cogrobot.media import gif_bytes
 
@@ -46,22 +47,25 @@ class Sample:
 
 
 def read_logs(
-    logs: str | Path | Sequence[str | Path] | Iterable[dict],
+    logs: str | Path | Sequence[str | Path] | Iterable[dict] | Mapping[str, str | Path],
 ) -> tuple[dict[str, list[tuple[float, float]]], int]:
     """JSONL logs -> ({stage: [(step, loss), ...]}, number of unreadable lines skipped).
 
-    ``logs`` is a JSONL file, a folder (every ``*.jsonl`` below it, e.g. a run directory), a list of files,
-    or records already parsed.
+    ``logs`` is a JSONL file, a folder (every ``*.jsonl`` below it; links are not followed), a list of
+    files, records already parsed, or ``{stage: file}`` (e.g. :meth:`~cogrobot.rundir.RunDir.training_logs`,
+    a run's trainings by task).
     Lines without numeric "step" and "loss" are ignored (other events share the files); a line that
-    is not JSON (e.g. cut off by a kill) is counted and skipped. The stage is the "stage" key or "train".
+    is not JSON (e.g. cut off by a kill) is counted and skipped. The stage is the "stage" key, else the
+    file's stage in a mapping, else "train".
     """
-    records: list[dict] = []
+    records: list[tuple[str, dict]] = []
     bad = 0
     if isinstance(logs, (str, Path)):
         logs = [logs]
-    for item in logs:
+    items = logs.items() if isinstance(logs, Mapping) else ((None, item) for item in logs)
+    for label, item in items:
         if isinstance(item, dict):
-            records.append(item)
+            records.append((label, item))
             continue
         path = Path(item)
         files = sorted(path.rglob("*.jsonl")) if path.is_dir() else [path]
@@ -75,13 +79,19 @@ def read_logs(
                     bad += 1
                     continue
                 if isinstance(rec, dict):
-                    records.append(rec)
+                    records.append((label, rec))
     curves: dict[str, list[tuple[float, float]]] = {}
-    for rec in records:
+    for label, rec in records:
         step, loss = rec.get("step"), rec.get("loss")
         if isinstance(step, (int, float)) and isinstance(loss, (int, float)) and not isinstance(loss, bool):
-            curves.setdefault(str(rec.get("stage") or "train"), []).append((float(step), float(loss)))
+            curves.setdefault(str(rec.get("stage") or label or "train"), []).append((float(step), float(loss)))
     return {k: sorted(v) for k, v in curves.items()}, bad
+
+
+def curves_caption(curves: dict[str, list[tuple[float, float]]]) -> str:
+    """One line naming every plotted stage, its last step and its last loss."""
+    parts = [f"{stage} ({pts[-1][0]:.0f} steps, last loss {pts[-1][1]:.4g})" for stage, pts in curves.items()]
+    return "One panel per training: " + "; ".join(parts) + "."
 
 
 def loss_plot_png(curves: dict[str, list[tuple[float, float]]]) -> bytes:
@@ -115,6 +125,8 @@ def _img(data: bytes, mime: str, alt: str, cls: str) -> str:
 def _metrics_html(metrics: dict[str, Any] | None) -> str:
     if not metrics:
         return "<p>No metrics were computed for this run.</p>"
+    verdicts = "".join(f"<li>{html.escape(line)}</li>" for line in baseline_sentences(metrics))
+    verdicts = f"<ul>{verdicts}</ul>" if verdicts else ""
     head = "<tr><th>Metric</th><th>Mean ± std</th><th>95% CI</th><th>n</th><th>Note</th></tr>"
     body = "".join(
         "<tr"
@@ -134,7 +146,7 @@ def _metrics_html(metrics: dict[str, Any] | None) -> str:
         for c in metrics["clips"]
     )
     clips = f"<details><summary>Per clip</summary><table>{clip_head}{clip_rows}</table></details>"
-    return f"<table>{head}{body}</table>{note}{clips}"
+    return f"{verdicts}<table>{head}{body}</table>{note}{clips}"
 
 
 def _animations_html(anims: Sequence[Animation], empty: str) -> str:
@@ -171,15 +183,16 @@ def write_report(
 ) -> Path:
     """Write the report page to ``path`` (atomically) and return it.
 
-    ``logs``: see :func:`read_logs`; ``metrics``: the dict from :mod:`cogrobot.eval.evaluate` (or None);
-    ``samples``: validation clips; ``rollouts``: policy rollouts (e.g. panels "predicted plan",
-    "executed"), or None to leave the section out.
+    ``logs``: see :func:`read_logs` (a run's: ``RunDir.training_logs()``); ``metrics``: the dict from
+    :mod:`cogrobot.eval.evaluate` (or None); ``samples``: validation clips; ``rollouts``: policy rollouts
+    (e.g. panels "predicted plan", "executed"), or None to leave the section out.
     """
     path = Path(path)
     title = title or f"cogrobot run: {path.parent.resolve().name}"
     curves, bad = read_logs(logs)
     if curves:
-        loss = _img(loss_plot_png(curves), "image/png", "loss curves", "plot")
+        loss = _img(loss_plot_png(curves), "image/png", f"loss curves: {', '.join(curves)}", "plot")
+        loss += f'<p class="small">{html.escape(curves_caption(curves))}</p>'
         if bad:
             loss += f'<p class="small">{bad} unreadable log lines skipped.</p>'
     else:

@@ -123,10 +123,33 @@ def run_ablation(
             }
         )
     table = aggregate(rows)
-    result = {"over": over, "seeds": seeds, "runs": rows, "table": table}
+    against = against_sft(jobs)
+    result = {"over": over, "seeds": seeds, "runs": rows, "table": table, "against_sft": against}
     write_json(out / "ablation.json", result)
-    write_text(out / "ablation.md", markdown(table, seeds))
+    write_text(out / "ablation.md", markdown(table, seeds, against))
     return result
+
+
+def against_sft(jobs: list[tuple]) -> list[str]:
+    """One sentence per flow-guided run that has an SFT twin (the same dataset, seed and other values with
+    ``conditioner=none``): does it beat it, paired over the clips both scored (see ``baseline_sentences``)."""
+    from cogrobot.eval.evaluate import baseline_sentences
+    from cogrobot.rundir import RunDir
+
+    runs = {(d, label(v), s): run_dir for d, v, s, _, run_dir in jobs}
+    out = []
+    for dataset, variant, s, _, run_dir in jobs:
+        if variant.get("conditioner", "none") == "none":
+            continue
+        twin = runs.get((dataset, label({**variant, "conditioner": "none"}), s))
+        files = [RunDir(r).metrics_file for r in (run_dir, twin) if r is not None]
+        if len(files) < 2 or not all(f.is_file() for f in files):
+            continue
+        result, sft = (json.loads(f.read_text()) for f in files)
+        sentence = baseline_sentences(result, sft)[-1:]
+        if sentence and "SFT" in sentence[0]:
+            out.append(f"{dataset} | {label(variant)} | seed {s}: {sentence[0]}")
+    return out
 
 
 def aggregate(rows: list[dict]) -> list[dict]:
@@ -151,8 +174,9 @@ def aggregate(rows: list[dict]) -> list[dict]:
     return table
 
 
-def markdown(table: list[dict], seeds: int) -> str:
-    """The table in the paper's Table 3 shape: one row per dataset and method."""
+def markdown(table: list[dict], seeds: int, against: list[str] = ()) -> str:
+    """The table in the paper's Table 3 shape: one row per dataset and method; then, per flow-guided run
+    with an SFT twin, whether it beats it (``against``, from :func:`against_sft`)."""
     head = "| Dataset | Method | " + " | ".join(name for _, name in COLUMNS) + " |"
     lines = [head, "|" + "---|" * (len(COLUMNS) + 2)]
     for e in table:
@@ -166,6 +190,8 @@ def markdown(table: list[dict], seeds: int) -> str:
         lines.append(f"| {e['dataset']} | {e['variant']} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append(f"Mean ± sample std over {seeds} seed(s); each run scores its validation clips (see its metrics.md).")
+    if against:
+        lines += ["", *(f"- {line}" for line in against)]
     return "\n".join(lines) + "\n"
 
 

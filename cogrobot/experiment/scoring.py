@@ -22,7 +22,7 @@ from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.data.dataset import PreparedDataset, to_uint8
 from cogrobot.data.store import FlowNormalizer, load_normalizer
 from cogrobot.rundir import RunDir
-from cogrobot.train.validation import clip_epe, evenly_spaced, flow_of, sample_clip
+from cogrobot.train.validation import clip_epe, evenly_spaced, flow_of, sample_clip, spread_over_episodes
 
 
 def _data_normalizer(models, data_dir) -> FlowNormalizer:
@@ -51,8 +51,9 @@ def score_video_run(
     run's, see :meth:`RunDir.sampling`) with ``steps`` DDIM steps if given. With flow-guided compositing
     (``sampling.static_px``) the scored clip is the composited plan and the scored flow is zero where it
     keeps frame 0; the generator's own frames and text-to-flow's own flow are scored beside them, and the
-    ground-truth-flow clip is composited with the ground-truth flow. Returns the metrics dict, the first
-    ``keep_samples`` clips' arrays (ids, text, gt, gt_flow, gen_flow, pred) and the video task.
+    ground-truth-flow clip is composited with the ground-truth flow. Returns the metrics dict, the arrays of
+    ``keep_samples`` of the clips, from as many episodes as they span (ids, text, gt, gt_flow, gen_flow,
+    pred; :func:`~cogrobot.train.validation.spread_over_episodes`) and the video task.
     ``assembler``: the running run's, whose text encoder is reused (see ``RunDir.load_video_models``).
     """
     from cogrobot.control.planner import planner_of
@@ -68,7 +69,9 @@ def score_video_run(
     norm = _data_normalizer(models, data_dir)
     evaluator = VideoEvaluator(eval_config)
     keep = {k: [] for k in ("ids", "text", "gt", "gt_flow", "gen_flow", "pred")}
-    for n, i in enumerate(evenly_spaced(len(val), clips)):
+    picked = evenly_spaced(len(val), clips)
+    shown = set(spread_over_episodes(picked, val.arrays["episode_index"], keep_samples))
+    for i in picked:
         item = val[i]
         gt, gt_flow = to_uint8(item["video"][None]), to_uint8(item["flow_video"][None])  # (F, H, W, 3) uint8
         planner.reset(seed + i, None)
@@ -101,7 +104,7 @@ def score_video_run(
             generated=generated,
             flow_generated=flow_raw,
         )
-        if n < keep_samples:
+        if i in shown:
             for k, v in zip(keep, (cid, item["instruction"], gt, gt_flow, plan.flow_video, plan.frames)):
                 keep[k].append(v)
     return evaluator.result(), keep, models.video_task

@@ -198,7 +198,7 @@ def stage_report(ctx: RunContext, out: Path) -> dict:
         for j, (cid, text) in enumerate(zip(ev["ids"], ev["text"]))
     ]
     metrics = json.loads(ctx.run.metrics_file.read_text())
-    path = write_report(ctx.run.report_file, ctx.config.to_yaml(), ctx.run.root, metrics, samples)
+    path = write_report(ctx.run.report_file, ctx.config.to_yaml(), ctx.run.training_logs(), metrics, samples)
     return {"report": str(path)}
 
 

@@ -33,6 +33,19 @@ def evenly_spaced(n_total: int, n: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n_total - 1, min(n, n_total))})
 
 
+def spread_over_episodes(indices: list[int], episode_of, n: int) -> list[int]:
+    """Up to ``n`` of ``indices`` (in their order), taking every episode's first clip before any episode's
+    second, and so on: samples shown from as many episodes as there are. ``episode_of[i]``: clip i's episode."""
+    seen: dict[int, int] = {}
+    ranked = []
+    for i in indices:
+        e = int(episode_of[i])
+        ranked.append((seen.get(e, 0), i))
+        seen[e] = seen.get(e, 0) + 1
+    chosen = {i for _, i in sorted(ranked)[: max(n, 0)]}
+    return [i for i in indices if i in chosen]
+
+
 def sample_clip(gen, item: dict, text, mask, *, seed: int, steps: int | None = None, condition=None):
     """(1, F, 3, H, W) in [-1, 1]: ``gen``'s video for a dataset item, with noise seed ``seed``."""
     g = torch.Generator().manual_seed(int(seed))
