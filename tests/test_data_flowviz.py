@@ -222,10 +222,6 @@ def test_training_and_scoring_refuse_data_of_the_other_wheel(tmp_path, tiny, tin
         _data_normalizer(models, tiny_data)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="cogrobot/data/prepare.py does not pass data.flow_wheel on yet (issue 16 item 17: the lead applies it)",
-)
 def test_prepare_draws_and_records_the_configured_wheel(tmp_path, tiny):
     from cogrobot.data.dataset import PreparedDataset
     from cogrobot.data.episodes import write_episode

@@ -145,6 +145,7 @@ def _allocate_splits(staging: Path, cfg: DataConfig, parts: dict, max_mag: float
                     "scales": [float(x) for x in p["scales"]],
                     "offset": offset,
                     "gamma": cfg.flow_gamma,
+                    "wheel": cfg.flow_wheel,
                     "num_frames": cfg.num_frames,
                     "interval": cfg.interval,
                 }
@@ -367,7 +368,12 @@ def _prepare(
             "inputs_algo": algo,
             "inputs_hash": json_digest(inputs),
             "content_hash": content_hash,
-            "normalizer": {"mode": cfg.normalize, "max_mag": max_mag, "gamma": cfg.flow_gamma},
+            "normalizer": {
+                "mode": cfg.normalize,
+                "max_mag": max_mag,
+                "gamma": cfg.flow_gamma,
+                "wheel": cfg.flow_wheel,
+            },
             "instructions": instructions,
             "splits": splits,
             "summary": summary,
