@@ -1,0 +1,39 @@
+#!/bin/bash
+# Issue 15 item 4: the paper's closed-loop protocol on one task, rows DP, CogRobot (goal-diffusion with
+# goals from the flow route), SFT goals (the flow ablation) and oracle goals; then the table with Wilson
+# intervals and each row's difference to DP paired by seed (the same simulator seeds for every row).
+# Usage: scripts/results15_closed_loop.sh TASK [SEEDS] [RUNS] [ROWS...]
+#   TASK: two-arm-lift | transfer-cube; ROWS (default all): dp flow sft oracle
+# Policies: runs/results15/policy/TASK-{diffusion-policy,goal-diffusion}-s0; planners: the video
+# ablation's runs/results15/video/TASK/conditioner-{concat,none}/seed0. One torch thread, niced;
+# a row whose eval.json exists is skipped (delete it to rerun).
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=egl HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+t=$1; seeds=${2:-10}; runs=${3:-10}; shift; shift; shift
+rows=${*:-dp flow sft oracle}
+case $t in
+  two-arm-lift) sim="--sim robosuite --task two-arm-lift --max-steps 250" ;;
+  transfer-cube) sim="--sim aloha --task transfer-cube --max-steps 400" ;;
+  *) echo "unknown task $t (two-arm-lift | transfer-cube)"; exit 2 ;;
+esac
+P=runs/results15/policy; V=runs/results15/video/$t; O=runs/results15/closed-loop/$t-${seeds}x$runs
+mkdir -p $O runs/logs
+for row in $rows; do
+  case $row in
+    dp) args="--policy $P/$t-diffusion-policy-s0" ;;
+    flow) args="--policy $P/$t-goal-diffusion-s0 --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
+    sft) args="--policy $P/$t-goal-diffusion-s0 --planner $V/conditioner-none/seed0 --replan-every 16" ;;
+    oracle) args="--policy $P/$t-goal-diffusion-s0 --planner oracle --replan-every 16" ;;
+    *) echo "unknown row $row (dp flow sft oracle)"; exit 2 ;;
+  esac
+  [ -f $O/$row/eval.json ] && { echo "$O/$row: done"; continue; }
+  /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 eval $sim $args --seeds $seeds --runs $runs \
+    --out $O/$row >> runs/logs/closed-loop-$t-${seeds}x$runs-$row.log 2>&1 || exit 1
+done
+labels=(); evals=()
+for row in dp flow sft oracle; do
+  [ -f $O/$row/eval.json ] || continue
+  case $row in dp) l=DP;; flow) l="CogRobot (flow route)";; sft) l="SFT goals";; oracle) l="oracle goals";; esac
+  labels+=(--label "$l"); evals+=($O/$row)
+done
+.venv/bin/cogrobot eval-table "${evals[@]}" "${labels[@]}" --baseline DP --out $O/table.md
