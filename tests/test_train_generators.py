@@ -187,6 +187,35 @@ def test_latent_cache_is_reused_and_keyed_by_the_autoencoder(tmp_path, tiny, run
     assert cache_key(gen, "other", "train") != cache_key(gen, "h", "train")
 
 
+@pytest.mark.parametrize("damage", ["overwrite", "truncate", "rows"])
+def test_a_damaged_latent_cache_is_encoded_again(tmp_path, tiny, run, tiny_data, damage):
+    from safetensors.torch import save_file
+
+    from cogrobot.data.dataset import PreparedDataset
+    from cogrobot.train.latents import cache_key, cached_latents
+    from cogrobot.train.tasks import task_generator
+
+    gen = task_generator("text-to-flow", Assembler(tiny.video_config(), get_registry()), RunDir(run))
+    clips = PreparedDataset(tiny_data, "train")
+    first = cached_latents(gen, clips, ("flow_video",), cache_root=tmp_path, content_hash="h", log=lambda m: None)
+    file = tmp_path / cache_key(gen, "h", "train") / "flow_video.safetensors"
+    data = bytearray(file.read_bytes())
+    if damage == "overwrite":  # bytes inside the tensor: only the digest in meta.json sees it
+        data[-16:] = b"\x00" * 16
+        file.write_bytes(bytes(data))
+    elif damage == "truncate":
+        file.write_bytes(bytes(data[: len(data) // 2]))
+    else:  # a readable file of another split's size
+        save_file({"latent": first["flow_video"][:1].contiguous()}, str(file))
+    logs = []
+    again = cached_latents(gen, clips, ("flow_video",), cache_root=tmp_path, content_hash="h", log=logs.append)
+    assert any(f"latent cache {file}" in m and "encoding it again" in m for m in logs), logs
+    assert torch.equal(again["flow_video"], first["flow_video"])
+    logs.clear()
+    cached_latents(gen, clips, ("flow_video",), cache_root=tmp_path, content_hash="h", log=logs.append)
+    assert logs[-1].startswith("latents reused")  # the rewritten file is whole again
+
+
 def test_eval_flow_scores_generated_flow_against_zero_flow(tmp_path, run, tiny_data):
     from cogrobot.data.dataset import PreparedDataset
     from cogrobot.io import read_json

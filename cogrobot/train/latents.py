@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from cogrobot.io import atomic_path, write_json
+from cogrobot.io import read_json, write_json
 
 #: Which latents each training task needs: ``first_frame`` (the InP condition), ``video``, ``flow_video``.
 TASK_KINDS = {
@@ -92,14 +92,35 @@ def cached_latents(
     log: Callable[[str], None] = print,
     progress: bool = True,
 ) -> dict[str, torch.Tensor]:
-    """The split's latents of ``kinds``, from ``cache_root`` when there, else encoded and written there."""
-    from safetensors.torch import load_file, save_file
+    """The split's latents of ``kinds``, from ``cache_root`` when there, else encoded and written there.
+
+    Each latent file is checked on read (:func:`cogrobot.weights.read_weights`: the digest recorded in
+    the folder's ``meta.json``, a readable header, finite values, one row per clip); a damaged or stale
+    file is logged and encoded again, since a cache can always be recomputed.
+    """
+    from cogrobot.core.errors import DataError
+    from cogrobot.weights import read_weights, save_weights
 
     folder = Path(cache_root) / cache_key(generator, content_hash, split)
     files = {k: folder / f"{k}.safetensors" for k in kinds}
-    have = {k: load_file(str(f))["latent"] for k, f in files.items() if f.is_file()}
-    if have and any(v.shape[0] != len(clips) for v in have.values()):
-        raise RuntimeError(f"{folder}: latent cache does not match the split ({len(clips)} clips); delete the folder")
+    meta_file = folder / "meta.json"
+    try:
+        digests = (read_json(meta_file).get("digests") or {}) if meta_file.is_file() else {}
+    except DataError:
+        digests = {}
+    have = {}
+    for kind, f in files.items():
+        if not f.is_file():
+            continue
+        try:
+            z = read_weights(f, digest=digests.get(kind))["latent"]
+        except (DataError, KeyError) as exc:
+            log(f"latent cache {f} is damaged ({exc}); encoding it again")
+            continue
+        if z.shape[0] != len(clips):
+            log(f"latent cache {f} holds {z.shape[0]} clips, the split {len(clips)}; encoding it again")
+            continue
+        have[kind] = z
     missing = tuple(k for k in kinds if k not in have)
     if not missing:
         log(f"latents reused from {folder}")
@@ -107,10 +128,9 @@ def cached_latents(
     new = encode_split(generator, clips, missing, log=log, progress=progress)
     folder.mkdir(parents=True, exist_ok=True)
     for kind, z in new.items():
-        with atomic_path(folder / f"{kind}.safetensors") as tmp:
-            save_file({"latent": z.contiguous()}, str(tmp))
+        digests[kind] = save_weights({"latent": z.contiguous()}, folder / f"{kind}.safetensors")
     write_json(
-        folder / "meta.json",
+        meta_file,
         {
             "format": FORMAT,
             "generator": type(generator).__name__,
@@ -120,6 +140,7 @@ def cached_latents(
             "clips": len(clips),
             "kinds": sorted(set(have) | set(new)),
             "shape": {k: list(v.shape[1:]) for k, v in {**have, **new}.items()},
+            "digests": {k: digests[k] for k in sorted(set(have) | set(new)) if k in digests},
         },
     )
     return {**have, **new}
