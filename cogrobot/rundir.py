@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from cogrobot import __version__, runtime
-from cogrobot.config import TASKS, RunConfig, load_config, read_yaml
+from cogrobot.config import TASKS, RunConfig, load_config
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.io import read_json, write_json, write_text
 
@@ -78,8 +78,11 @@ class TrainDir:
         write_json(self.data_file, data)
 
     def trained_config(self) -> RunConfig:
-        """The run config this was trained with."""
-        return RunConfig.model_validate(read_yaml(self.config_file, "training run config"))
+        """The run config this was trained with; a missing, unreadable or invalid run.yaml is a one-line
+        ConfigError naming it (and the field)."""
+        if not self.config_file.is_file():
+            raise ConfigError(f"training run config '{self.config_file}' not found")
+        return load_config(self.config_file)
 
     def trained_data(self) -> dict:
         """data.json: the dataset it trained on and its flow normaliser."""

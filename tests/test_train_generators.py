@@ -303,3 +303,17 @@ def test_a_bad_sampling_section_in_a_run_config_is_one_line(tmp_path):
     with pytest.raises(ConfigError, match=r"config.yaml: field 'sampling.static_px'") as err:
         RunDir(tmp_path).sampling(None)
     assert "\n" not in str(err.value)
+
+
+def test_a_bad_training_run_config_is_one_line(tmp_path):
+    """A training folder's run.yaml is read as a config: a bad value or a missing file names the file."""
+    from cogrobot.rundir import TrainDir
+
+    train = TrainDir(tmp_path / "train" / "policy")
+    with pytest.raises(ConfigError, match=r"training run config '.*run.yaml' not found"):
+        train.trained_config()
+    train.config_file.parent.mkdir(parents=True)
+    train.config_file.write_text("train: {steps: abc}\n")
+    with pytest.raises(ConfigError, match=r"run.yaml: field 'train.steps'") as err:
+        train.trained_config()
+    assert "\n" not in str(err.value)
