@@ -164,3 +164,35 @@ def test_bad_episode_files_are_skipped_and_listed_or_stop_with_strict(tmp_path, 
         os.truncate(episodes / f"ep{i}.hdf5", 10)
     none = CliRunner().invoke(main, [*args, "--run-dir", str(tmp_path / "none")])
     assert none.exit_code == 2 and "no usable episode (3 bad" in none.output
+
+
+def test_damaged_frame_bytes_are_skipped_and_listed(tmp_path, tiny):
+    """Frames stored as PNG bytes are decoded only when the dataset loads them: one garbled frame in one
+    file skips that file (listed), as a truncated file is, instead of stopping the training."""
+    import cv2
+    import h5py
+
+    episodes = tmp_path / "episodes"
+    for i in range(3):
+        write_episode(episodes / f"ep{i}.hdf5", synthetic_episode(8, size=16, seed=i, dim=4))
+    for i in range(3):  # re-store every file's frames as one PNG per frame, (T, L) zero-padded bytes
+        with h5py.File(episodes / f"ep{i}.hdf5", "r+") as f:
+            group = f["observations/images"]
+            cam = next(iter(group))
+            frames = group[cam][()]
+            blobs = [cv2.imencode(".png", fr[..., ::-1])[1].tobytes() for fr in frames]
+            if i == 1:
+                blobs[3] = b"\x89PNG garbled" + bytes(20)
+            width = max(map(len, blobs))
+            del group[cam]
+            group[cam] = np.stack([np.frombuffer(b.ljust(width, b"\0"), np.uint8) for b in blobs])
+    run = tmp_path / "run"
+    args = ["train", "policy", "--episodes", str(episodes), "--run-dir", str(run), "--steps", "1"]
+    args += tiny.args("train.warmup_steps=0", policy="goal-diffusion")
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "skipped ep1:" in result.output and "frame 3 is not a decodable" in result.output
+    data = json.loads((run / "train" / "policy" / "data.json").read_text())
+    assert data["files"] == 2 and data["samples"] == 16 and data["bad_episodes"] == 1
+    strict = CliRunner().invoke(main, [*args, "--run-dir", str(tmp_path / "strict"), "--strict"])
+    assert strict.exit_code == 2 and "frame 3 is not a decodable" in strict.output and "Traceback" not in strict.output

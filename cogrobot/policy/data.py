@@ -137,12 +137,15 @@ class PolicyDataset(Dataset):
         *,
         camera: str | None = None,
         names: Sequence[str] | None = None,
+        bad=None,
         **kwargs,
     ) -> PolicyDataset:
         """Read episode files (HDF5, ALOHA layout) one at a time, keeping only resized frames of ``camera``.
 
         ``camera=None`` takes each file's first camera (and reads no other). ``names``: the episodes'
-        names in the goal cache (default: the file stems).
+        names in the goal cache (default: the file stems). ``bad`` (a
+        :class:`~cogrobot.data.episodes.BadEpisodes`): a file that fails to read is skipped and listed
+        there (or raises, when it is strict); without it the first bad file raises.
         """
         from cogrobot.data.episodes import episode_cameras, read_episode
 
@@ -160,9 +163,21 @@ class PolicyDataset(Dataset):
         goals = kwargs.get("goals")
         if goals is not None and goals.uses_plans and kwargs.get("with_goal", True):
             goals.cache.check(names, paths, flow=goals.flow, camera=camera)
-        self = cls([read(paths[0])], names=names[:1], **kwargs)
-        for path, name in zip(paths[1:], names[1:]):
-            self.add_episode(read(path), None, source=str(path), name=name)
+        self = None
+        for path, name in zip(paths, names):
+            try:
+                episode = read(path)
+            except DataError as exc:  # e.g. damaged frame bytes, found only when the frames are decoded
+                if bad is None:
+                    raise
+                bad.skip(name, exc)
+                continue
+            if self is None:
+                self = cls([episode], names=[name], **kwargs)
+            else:
+                self.add_episode(episode, None, source=str(path), name=name)
+        if self is None:
+            raise bad.none_usable(os.path.dirname(str(paths[0])) or ".")
         self.offsets = np.concatenate([[0], np.cumsum([len(a) for a in self.actions])])
         return self
 

@@ -156,11 +156,14 @@ def build_policy_training(assembler: Assembler, episodes: str | Path, strict: bo
         return {"paths": [paths[i] for i in idx], "names": [names[i] for i in idx]}
 
     camera, seed = config.data.camera, config.seed
-    dataset = dataset_for(policy, **subset(train_idx), camera=camera, seed=seed)
+    dataset = dataset_for(policy, **subset(train_idx), camera=camera, seed=seed, bad=bad)
     val = None
     if val_idx:  # the same goal source without augmentation, on goals fixed at epoch 0
-        val = dataset_for(policy, **subset(val_idx), camera=camera, seed=seed, goals=dataset.goals)
+        val = dataset_for(policy, **subset(val_idx), camera=camera, seed=seed, goals=dataset.goals, bad=bad)
         val = val.view(augment=0.0)
+    read = set(dataset.names) | set(val.names if val is not None else ())  # without files whose frames failed
+    paths, names = [p for p, n in zip(paths, names) if n in read], [n for n in names if n in read]
+    held_out = [n for n in held_out if n in read]
     policy.set_normalizer(dataset.stats())
     tcfg = config.train.for_task(TASK)
     loader = PolicyLoaderFactory(dataset, tcfg.batch_size, seed=config.seed, num_workers=tcfg.num_workers)
