@@ -94,6 +94,26 @@ def test_pick_latest_plan_and_closest_frame():
         pick(steps, 3, 4, 3, 5, fixed=5)
 
 
+def test_bad_episode_files_are_skipped_and_listed_or_stop_with_strict(tmp_path):
+    """As every command that reads episodes: a truncated file is skipped and listed, --strict stops."""
+    import os
+
+    eps = write_episodes(tmp_path / "eps", lengths=(13, 10, 9))
+    os.truncate(eps / "ep1.hdf5", (eps / "ep1.hdf5").stat().st_size // 2)
+    logs = []
+    summary = build(eps, tmp_path / "cache", log=logs.append)
+    assert summary["bad_episodes"] == 1 and summary["bad"][0]["episode"] == "ep1"
+    assert any(m.startswith("[goals] skipped ep1:") for m in logs)
+    manifest = json.loads((tmp_path / "cache" / "goals.json").read_text())
+    assert manifest["complete"] and sorted(manifest["episodes"]) == ["ep0", "ep2"]
+    with pytest.raises(DataError, match="ep1.hdf5"):
+        build(eps, tmp_path / "strict", strict=True)
+    for i in (0, 2):
+        os.truncate(eps / f"ep{i}.hdf5", 10)
+    with pytest.raises(DataError, match="no usable episode"):
+        build(eps, tmp_path / "none")
+
+
 def test_cache_layout_and_seeds(cache, tmp_path):
     eps, out = cache
     manifest = json.loads((out / "goals.json").read_text())

@@ -39,13 +39,14 @@ def policy():
 @click.option("--seed", default=0, show_default=True, type=int, help="Noise seed of the plans.")
 @click.option("--device", default="cpu", show_default=True, help="Torch device of the generators.")
 @click.option("--force", is_flag=True, help="Start over when --out holds goals of another planner or settings.")
-def goals(planner_run, episodes, out, every, camera, sample_steps, seed, device, force):
+@click.option("--strict", is_flag=True, help="Stop at the first bad episode file instead of skipping it.")
+def goals(planner_run, episodes, out, every, camera, sample_steps, seed, device, force, strict):
     """Cache a video run's predicted goals on the training episodes (for planner goals and goal_flow).
 
     From each episode's own frame at steps 0, EVERY, 2 EVERY, ... the run's planner predicts a clip (and
     its flow video), as 'cogrobot eval --planner RUN --replan-every EVERY' will. A rerun with the same
     arguments reuses what is done, so a killed run continues; other models, episodes or settings in OUT
-    are refused (--force starts over). Train on it with
+    are refused (--force starts over). Bad episode files are skipped and listed (--strict stops). Train on it with
 
     \b
     cogrobot train policy --episodes EPISODES --set policy.goal_source=planner --set policy.goal_cache=OUT
@@ -64,6 +65,7 @@ def goals(planner_run, episodes, out, every, camera, sample_steps, seed, device,
         seed=seed,
         device=device,
         force=force,
+        strict=strict,
         log=click.echo,
     )
     click.echo(json.dumps(summary, indent=1))

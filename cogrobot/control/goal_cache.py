@@ -80,12 +80,14 @@ def build_goal_cache(
     seed: int = 0,
     device: str = "cpu",
     force: bool = False,
+    strict: bool = False,
     log: Callable[[str], None] = print,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Plan every ``every`` steps of every episode under ``episodes`` with ``planner_run``'s models into ``out``.
 
-    Returns a summary (episodes planned now and before, plans, seconds, the cache key).
+    Returns a summary (episodes planned now and before, plans, seconds, the cache key, the bad episode
+    files skipped: ``strict`` stops at the first instead).
     """
     from cogrobot.control.planner import video_planner
 
@@ -100,6 +102,7 @@ def build_goal_cache(
         sample_steps=sample_steps,
         seed=seed,
         force=force,
+        strict=strict,
         log=log,
         progress=progress,
     )
@@ -116,6 +119,7 @@ def plan_episodes(
     sample_steps: int = 10,
     seed: int = 0,
     force: bool = False,
+    strict: bool = False,
     log: Callable[[str], None] = print,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -123,7 +127,7 @@ def plan_episodes(
     keys: models, frame_interval, frames, flow, ...) identifies it; :func:`build_goal_cache` without the loading."""
     from tqdm import tqdm
 
-    from cogrobot.data.episodes import list_episodes, read_frames
+    from cogrobot.data.episodes import BadEpisodes, list_episodes, read_frames
     from cogrobot.data.hashing import input_hash, json_digest
 
     if every < 1:
@@ -156,10 +160,17 @@ def plan_episodes(
     todo = [(n, p) for n, p in zip(names, paths) if n not in kept]
     if kept:
         log(f"[goals] {len(kept)} of {len(names)} episodes already planned in {out}; {len(todo)} to go")
+    bad = BadEpisodes(strict)  # as every command that reads episodes: skip and list (strict: stop)
     plans_made, bar = 0, tqdm(total=len(todo), desc="goal cache", unit="ep", disable=not (progress and todo))
     try:
         for name, path in todo:
-            frames, ep = read_frames(path, camera, lambda length: np.arange(0, length, every))
+            try:
+                frames, ep = read_frames(path, camera, lambda length: np.arange(0, length, every))
+            except DataError as exc:
+                bad.skip(name, exc)
+                log(f"[goals] skipped {name}: {exc}")
+                bar.update(1)
+                continue
             steps = np.arange(0, len(ep), every)
             rgb, flow = [], []
             for step, frame in zip(steps, frames):
@@ -176,6 +187,9 @@ def plan_episodes(
             bar.update(1)
     finally:
         bar.close()
+    names = [n for n in names if n in kept]
+    if not names:
+        raise bad.none_usable(episodes)
     key = json_digest({"planner_key": planner_key, "episodes": {n: inputs[n] for n in names}})
     G.write_manifest(out, {**base, "episodes": {n: kept[n] for n in names}, "key": key, "complete": True})
     seconds = time.perf_counter() - t0
@@ -192,6 +206,7 @@ def plan_episodes(
         "flow": record["flow"],
         "seconds": round(seconds, 2),
         "seconds_per_plan": round(seconds / plans_made, 3) if plans_made else None,
+        **bad.summary(),
     }
     log(
         f"[goals] {len(names)} episodes ({len(todo)} planned now, {plans_made} plans) every {every} steps "
