@@ -1,0 +1,216 @@
+"""Point-cloud observations (DP3's input): depth + camera -> world points, cropped, farthest-point sampled.
+
+One module makes the clouds of training data (every step of an episode, once, when the policy
+dataset loads) and of closed-loop control (the simulator's current depth image), so both see
+identically made points. Shapes (T steps, H, W = the camera's image size, N = ``num_points``,
+C = 3 for xyz or 6 for xyz + rgb)::
+
+    depth       (T, H, W) float   metres along the optical axis (z of the camera frame)
+    intrinsics  (3, 3)            pinhole K, pixel centres at integer coordinates
+    extrinsics  (T, 4, 4)         world-from-camera, OpenCV axes (x right, y down, z forward)
+    rgb         (T, H, W, 3) uint8, the camera's frames (only with ``color``)
+    -> clouds   (T, N, C) float32 world metres [, rgb in [0, 1]]
+
+These are the conventions of :class:`cogrobot.core.types.CameraGeometry` and of the episode layout
+(:mod:`cogrobot.data.geometry`); the world frame is the scene's (the ALOHA table frame, robosuite's
+world). A pixel becomes a point when it lies inside the workspace box (``x_min, y_min, z_min,
+x_max, y_max, z_max``); background pixels (the far clipping distance) and NaN depths never do.
+Farthest-point sampling then picks N of them, starting from a point drawn from
+``numpy.random.default_rng((seed, step))``, so a cloud is a function of (depth, camera, seed, step)
+only. It runs over all steps at once (one vectorised torch update of every step's distances per
+picked point). With fewer than N points in the box, points repeat; with none the step is an error.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cogrobot.core.errors import DataError
+from cogrobot.data.geometry import CAMERAS, DEPTH
+
+#: The ALOHA scene's table and the space above it (world metres: the table top is z = 0, so the
+#: table itself is cropped away and the cloud holds the arms and objects), as DP3 crops its scenes.
+DEFAULT_WORKSPACE = (-0.6, 0.2, 0.01, 0.6, 1.0, 0.8)
+STEPS_PER_BATCH = 64  # steps sampled together
+RECORD_HINT = "record the demonstrations with `cogrobot sim demos --geometry`"
+
+
+@dataclass(frozen=True)
+class PointCloudSpec:
+    """How clouds are made: N points, the workspace box (x_min, y_min, z_min, x_max, y_max, z_max), colour."""
+
+    num_points: int = 512
+    workspace: tuple[float, ...] = DEFAULT_WORKSPACE
+    color: bool = False
+
+    def __post_init__(self):
+        if self.num_points < 1:
+            raise ValueError(f"num_points must be >= 1, got {self.num_points}")
+        box = tuple(float(v) for v in self.workspace)
+        if len(box) != 6 or not all(lo < hi for lo, hi in zip(box[:3], box[3:])):
+            raise ValueError(f"workspace must be [x_min, y_min, z_min, x_max, y_max, z_max] with min < max, got {box}")
+        object.__setattr__(self, "workspace", box)
+
+    @property
+    def channels(self) -> int:
+        """C: 3 (xyz) or 6 (xyz + rgb)."""
+        return 6 if self.color else 3
+
+
+def back_project(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
+    """(T, H, W) depth, (3, 3) K, (T, 4, 4) world-from-camera -> (T, H*W, 3) float32 world points, row-major pixels."""
+    depth = np.asarray(depth, dtype=np.float32)
+    t, h, w = depth.shape
+    k = np.asarray(intrinsics, dtype=np.float64)
+    v, u = np.mgrid[0:h, 0:w]
+    rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones((h, w))], -1).reshape(-1, 3)
+    cam = depth.reshape(t, -1, 1) * rays.astype(np.float32)  # (T, HW, 3) camera frame
+    e = np.asarray(extrinsics, dtype=np.float32)
+    return np.einsum("tij,tpj->tpi", e[:, :3, :3], cam) + e[:, None, :3, 3]
+
+
+def farthest_point_sample(points, count, n: int, starts):
+    """Indices (B, n) of ``n`` farthest points of each row of ``points`` (B, M, 3) torch, of which the first
+    ``count`` (B,) are real (the rest is padding, never picked); each row starts at ``starts`` (B,).
+
+    Once a row's real points are all picked, its distances are 0 and it repeats its first real point.
+    Each of the n updates is a handful of in-place (B, M) operations on the coordinates held apart
+    (three times faster than reducing a (B, M, 3) difference).
+    """
+    import torch
+
+    b, m, _ = points.shape
+    rows, xyz = torch.arange(b), points.permute(2, 0, 1).contiguous()  # (3, B, M)
+    dist = torch.full((b, m), float("inf"))
+    dist[torch.arange(m)[None, :] >= count[:, None]] = -1.0  # padding: below any real distance
+    picked = torch.empty((b, n), dtype=torch.long)
+    current, d, tmp = starts.clone(), torch.empty(b, m), torch.empty(b, m)
+    for i in range(n):
+        picked[:, i] = current
+        c = points[rows, current]  # (B, 3): the newest pick of each row
+        torch.sub(xyz[0], c[:, 0:1], out=d).square_()
+        for axis in (1, 2):
+            torch.sub(xyz[axis], c[:, axis : axis + 1], out=tmp)
+            d.addcmul_(tmp, tmp)  # d: squared distance to the newest pick
+        torch.minimum(dist, d, out=dist)
+        current = dist.argmax(1)
+    return picked
+
+
+def point_clouds(
+    depth: np.ndarray,
+    intrinsics: np.ndarray,
+    extrinsics: np.ndarray,
+    spec: PointCloudSpec,
+    rgb: np.ndarray | None = None,
+    *,
+    seed: int = 0,
+    steps: np.ndarray | None = None,
+    source: str = "depth",
+) -> np.ndarray:
+    """(T, H, W) depth, K, (T, 4, 4) extrinsics [, (T, H, W, 3) uint8 rgb] -> (T, N, C) float32 clouds.
+
+    ``steps`` (T,) are the episode steps the rows show (default 0..T-1): the start of the sampling of
+    row t is drawn from ``(seed, steps[t])``. ``rgb`` is needed when ``spec.color``. A step without
+    any point in the workspace raises :class:`ValueError` naming ``source``.
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 3:
+        raise ValueError(f"{source}: depth must be (T, H, W), got {depth.shape}")
+    t, h, w = depth.shape
+    if np.shape(intrinsics) != (3, 3) or np.shape(extrinsics) != (t, 4, 4):
+        raise ValueError(
+            f"{source}: intrinsics must be (3, 3) and extrinsics ({t}, 4, 4), "
+            f"got {np.shape(intrinsics)} and {np.shape(extrinsics)}"
+        )
+    if spec.color and (rgb is None or np.shape(rgb) != (t, h, w, 3)):
+        raise ValueError(f"{source}: colour points need rgb frames ({t}, {h}, {w}, 3), got {np.shape(rgb)}")
+    steps = np.arange(t) if steps is None else np.asarray(steps, dtype=np.int64)
+    extrinsics, parts = np.asarray(extrinsics), []
+    for lo in range(0, t, STEPS_PER_BATCH):  # bounded memory: (64, H*W, 3) world points at a time
+        hi = min(t, lo + STEPS_PER_BATCH)
+        colour = np.asarray(rgb[lo:hi]).reshape(hi - lo, h * w, 3) if spec.color else None
+        parts.append(_clouds(depth[lo:hi], intrinsics, extrinsics[lo:hi], spec, colour, seed, steps[lo:hi], source))
+    return np.concatenate(parts)
+
+
+def _clouds(depth, intrinsics, extrinsics, spec, rgb, seed, steps, source) -> np.ndarray:
+    """:func:`point_clouds` of a few steps; ``rgb`` (T, H*W, 3) or None."""
+    import torch
+
+    world = back_project(depth, intrinsics, extrinsics)  # (T, HW, 3)
+    box = np.asarray(spec.workspace, dtype=np.float32)
+    inside = np.all((world >= box[:3]) & (world <= box[3:]), axis=-1)  # (T, HW); NaN compares False
+    count = inside.sum(1)
+    if (count == 0).any():
+        empty = int(np.argmax(count == 0))
+        raise ValueError(
+            f"{source}: step {int(steps[empty])}: no depth point inside the workspace box {list(spec.workspace)} "
+            "(x_min, y_min, z_min, x_max, y_max, z_max; world metres): widen it"
+        )
+    # Real points first in each row (stable: pixel order kept), padded to the largest count.
+    order = np.argsort(~inside, axis=1, kind="stable")[:, : int(count.max())]  # (T, M) pixel indices
+    pts = np.take_along_axis(world, order[..., None], axis=1)  # (T, M, 3)
+    starts = np.array([np.random.default_rng((seed, int(s))).integers(c) for s, c in zip(steps, count)])
+    idx = farthest_point_sample(
+        torch.from_numpy(np.ascontiguousarray(pts)), torch.from_numpy(count), spec.num_points, torch.from_numpy(starts)
+    ).numpy()  # (T, N) into the compacted rows
+    pixels = np.take_along_axis(order, idx, axis=1)  # (T, N) pixel indices
+    out = np.take_along_axis(world, pixels[..., None], axis=1)  # (T, N, 3)
+    if rgb is not None:
+        colours = np.take_along_axis(rgb, pixels[..., None], axis=1)
+        out = np.concatenate([out, colours.astype(np.float32) / 255.0], axis=-1)
+    return np.ascontiguousarray(out, dtype=np.float32)
+
+
+def point_cloud(depth, intrinsics, extrinsics, spec: PointCloudSpec, rgb=None, *, seed: int = 0, step: int = 0):
+    """One step: (H, W) depth, K, (4, 4) extrinsics [, (H, W, 3) rgb] -> (N, C) float32 (see :func:`point_clouds`)."""
+    return point_clouds(
+        np.asarray(depth)[None],
+        intrinsics,
+        np.asarray(extrinsics)[None],
+        spec,
+        None if rgb is None else np.asarray(rgb)[None],
+        seed=seed,
+        steps=np.array([step]),
+        source="observation",
+    )[0]
+
+
+def read_depth(path: str | os.PathLike, camera: str | None = None, who: str = "point clouds"):
+    """(depth (T, H, W) float32, intrinsics (3, 3), extrinsics (T, 4, 4)) of ``camera`` (None: the first with depth).
+
+    Reads only the depth and camera keys. An episode without them is a one-line :class:`DataError`
+    naming the file and saying how to record them (``who`` says what needs them).
+    """
+    import h5py
+
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            cams = list(f[DEPTH]) if DEPTH in f else []
+            if not cams:
+                raise DataError(f"{path}: no depth images ({who} need depth and camera poses); {RECORD_HINT}")
+            cam = camera or cams[0]
+            if cam not in cams:
+                raise DataError(
+                    f"{path}: no depth for camera '{cam}' ({who}); cameras with depth: {', '.join(cams)}; {RECORD_HINT}"
+                )
+            depth = np.asarray(f[f"{DEPTH}/{cam}"][()], dtype=np.float32)
+            k = np.asarray(f[f"{CAMERAS}/{cam}/intrinsics"][()], dtype=np.float64)
+            e = np.asarray(f[f"{CAMERAS}/{cam}/extrinsics"][()], dtype=np.float64)
+    except (OSError, KeyError, ValueError) as exc:
+        why = " ".join(str(exc).split())[:200]
+        raise DataError(f"{path}: corrupt or incomplete depth/camera keys: {why}") from None
+    if depth.ndim != 3 or k.shape != (3, 3) or e.shape != (len(depth), 4, 4):
+        raise DataError(
+            f"{path}: camera '{cam}' depth {depth.shape}, intrinsics {k.shape}, extrinsics {e.shape} "
+            "must be (T, H, W), (3, 3), (T, 4, 4)"
+        )
+    if not (np.isfinite(k).all() and np.isfinite(e).all()):
+        raise DataError(f"{path}: camera '{cam}' intrinsics or extrinsics hold NaN or infinite values")
+    return depth, k, e
