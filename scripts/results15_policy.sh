@@ -1,16 +1,21 @@
 #!/bin/bash
 # Issue 15: a policy on data/demos/TASK (100 demos with geometry) trained until the held-out open-loop
 # action error stops improving (val_fraction 0.1, every 500 steps, patience 6), resumable.
-# Usage: scripts/results15_policy.sh POLICY [TASK] [SEED]  (diffusion-policy | goal-diffusion; transfer-cube | two-arm-lift);
-# one torch thread, niced; rerun the same command to resume from the newest checkpoint.
+# Usage: [GOALS=CACHE] scripts/results15_policy.sh POLICY [TASK] [SEED]
+#   POLICY: diffusion-policy | goal-diffusion; TASK: transfer-cube | two-arm-lift
+#   GOALS: a goal cache (cogrobot policy goals) to train goal-diffusion on planner goals; the run dir
+#   then ends in -planner. One torch thread, niced; rerun the same command to resume.
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 p=$1; t=${2:-transfer-cube}; seed=${3:-0}
-dir=runs/results15/policy/$t-$p-s$seed
+dir=runs/results15/policy/$t-$p-s$seed; extra=()
+if [ -n "$GOALS" ]; then
+  dir=$dir-planner; extra=(--set policy.goal_source=planner --set policy.goal_cache=$GOALS)
+fi
 resume=""; ls $dir/train/policy/checkpoints/*/ >/dev/null 2>&1 && resume=--resume
 mkdir -p runs/logs
 exec /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 train policy --episodes data/demos/$t --run-dir $dir \
-  --policy $p $resume --steps 30000 --set seed=$seed \
+  --policy $p $resume --steps 30000 --set seed=$seed "${extra[@]}" \
   --set policy.prediction_type=sample --set train.per_task.policy.batch_size=16 \
   --set policy.val_fraction=0.1 --set train.eval_every=500 --set train.patience=6 --set train.checkpoint_every=500 \
-  >> runs/logs/policy-$t-$p-s$seed.log 2>&1
+  >> runs/logs/policy-$(basename $dir).log 2>&1
