@@ -4,7 +4,9 @@ Protocol (the paper's 10 seeds x 10 runs): run r of seed s starts from ``sim.res
 so every method meets the same initial states (matched seeds). The success rate of a seed is its
 fraction of successful runs; the report gives the mean and standard deviation across seeds and a
 95% Wilson interval over all episodes. A rollout that raises (planner, policy, simulator) or
-predicts a non-finite action ends as failed with its reason, and the evaluation goes on.
+predicts a non-finite action ends as failed with its reason, and the evaluation goes on. A point-cloud
+policy (``dp3``) gets each observation's depth and camera from :meth:`Simulator.geometry` (the render that
+``cogrobot sim demos --geometry`` records), counted as simulator time; other policies render nothing more.
 
 Every episode runs with ``threads`` torch (and OpenCV) threads, one by default: torch's results
 depend on its thread count in the last bits, and an episode's outcome must not depend on how it
@@ -95,12 +97,21 @@ class EvalSpec:
         from cogrobot.policy.control import RecedingHorizon
 
         policy = policy if policy is not None else self.load_policy(registry)
+        from cogrobot.core.errors import ConfigError
+
         plan = None
         if policy.uses_goal:
             plan = load_planner(
                 self.planner_spec, registry, steps=self.sample_steps, frame_interval=self.frame_interval
             )
-        return registry.build("simulator", self.sim_name, self.sim_params), lambda: RecedingHorizon(policy), plan
+        sim = registry.build("simulator", self.sim_name, self.sim_params)
+        if policy.uses_point_cloud and not sim.has_geometry:
+            sim.close()
+            raise ConfigError(
+                f"policy '{policy.name}' sees point clouds, but simulator '{self.sim_name}' renders no depth "
+                "(has_geometry is False)"
+            )
+        return sim, lambda: RecedingHorizon(policy), plan
 
     def planner_label(self, uses_goal: bool) -> str:
         """How eval.json and the default output folder name the planner: none, oracle or the video run's name."""
@@ -143,11 +154,18 @@ def rollout(
     env_seed = cfg.first_env_seed + 1000 * seed + run
     out = Rollout(seed, run, env_seed)
     digest = hashlib.sha1()
+    wants_camera = getattr(controller, "uses_point_cloud", False)  # depth + camera with each observation
+
+    def observed(obs):
+        if wants_camera:
+            obs.camera = next(iter(sim.geometry().cameras.values()))  # the observation camera's view
+        return obs
+
     try:
         if planner is not None:  # an oracle rolls out the expert here: not part of the per-step timings
             planner.reset(env_seed, sim)
         t0 = time.perf_counter()
-        obs = sim.reset(env_seed)
+        obs = observed(sim.reset(env_seed))
         out.seconds["simulator"] += time.perf_counter() - t0
         controller.reset(env_seed)
         wants_flow = getattr(controller, "uses_goal_flow", False)  # the plan's flow frame goes with the goal
@@ -169,7 +187,7 @@ def rollout(
                 raise FloatingPointError("policy returned a non-finite action")
             digest.update(np.ascontiguousarray(action).tobytes())
             t0 = time.perf_counter()
-            obs = sim.step(action)
+            obs = observed(sim.step(action))
             out.seconds["simulator"] += time.perf_counter() - t0
             out.steps = step + 1
             if sim.success():

@@ -9,16 +9,22 @@ from typing import Any, ClassVar
 import numpy as np
 
 from cogrobot.core.component import Component
-from cogrobot.core.types import SceneGeometry
+from cogrobot.core.types import CameraGeometry, SceneGeometry
 
 
 @dataclass
 class Observation:
-    """What the policy sees after a reset or step."""
+    """What the policy sees after a reset or step.
+
+    ``camera`` is the image camera's depth and pose (:class:`CameraGeometry`, from :meth:`Simulator.geometry`),
+    filled in only where something asks for it (closed-loop control of a point-cloud policy); None otherwise,
+    so an RGB-only rollout renders nothing more.
+    """
 
     image: np.ndarray  # (H, W, 3) uint8, third-person camera, right way up
     qpos: np.ndarray  # (D,) float32 joint positions + gripper openings, the action layout
     extras: dict[str, Any] = field(default_factory=dict)
+    camera: CameraGeometry | None = None  # depth (H, W), intrinsics, extrinsics of the image's camera
 
 
 class Expert(ABC):

@@ -1,12 +1,14 @@
-"""The built-in goal policies: ``goal-diffusion`` (the paper's controller) and ``diffusion-policy`` (its baseline).
+"""The built-in goal policies: ``goal-diffusion`` (the paper's controller), ``diffusion-policy`` and ``dp3``
+(its image and point-cloud baselines).
 
-Both live in :mod:`cogrobot.policy.model`; that module imports only torch at the top (torchvision and
-diffusers load when a policy is built), so registering them keeps every CLI call fast.
+They live in :mod:`cogrobot.policy.model` and :mod:`cogrobot.policy.dp3`; those modules import only torch at
+the top (torchvision and diffusers load when a policy is built), so registering them keeps every CLI call fast.
 """
 
 from __future__ import annotations
 
 from cogrobot.hookspecs import hookimpl
+from cogrobot.policy.dp3 import DP3Policy
 from cogrobot.policy.model import DiffusionPolicy, GoalDiffusionPolicy
 
 
@@ -14,3 +16,4 @@ from cogrobot.policy.model import DiffusionPolicy, GoalDiffusionPolicy
 def register_goal_policies(register):
     register(GoalDiffusionPolicy)
     register(DiffusionPolicy)
+    register(DP3Policy)

@@ -16,6 +16,11 @@ A policy that also sees the predicted flow (``uses_goal_flow``, the ``goal_flow`
 the plan's flow-video frame at the goal's index as well: ``ctrl.act(obs, goal, goal_flow)``; the
 controller's ``uses_goal_flow`` tells the eval loop to pass it.
 
+A point-cloud policy (``uses_point_cloud``: ``dp3``) needs each observation's depth and camera
+(``Observation.camera``; the controller's ``uses_point_cloud`` tells the eval loop to ask the simulator
+for them): every step's cloud is made by :func:`cogrobot.data.pointcloud.point_cloud` as in training,
+its sampling seeded by (the episode's seed, the step).
+
 ``act`` raises :class:`~cogrobot.policy.model.NonFiniteActionError` when the policy predicts NaN
 or inf; the eval loop ends the episode as failed and counts it.
 """
@@ -29,6 +34,7 @@ import numpy as np
 import torch
 
 from cogrobot.core import GoalPolicy, Observation
+from cogrobot.data.pointcloud import point_cloud
 from cogrobot.policy.data import resize_frames, to_tensor
 
 
@@ -52,8 +58,12 @@ class RecedingHorizon:
 
     def reset(self, seed: int = 0) -> None:
         """Start an episode: empty history and queue, sampling noise reseeded from ``seed``."""
-        self.history: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.policy.obs_steps)
+        # (frame or None, qpos, point cloud or None) of the last To steps
+        self.history: deque[tuple[np.ndarray | None, np.ndarray, np.ndarray | None]] = deque(
+            maxlen=self.policy.obs_steps
+        )
         self.queue: deque[np.ndarray] = deque()
+        self.seed, self.steps = int(seed), 0
         self.generator = torch.Generator().manual_seed(int(seed))
         self.last_chunk: np.ndarray | None = None  # (Ta, Da): the latest full prediction, for visualisation
         self.predictions, self.predict_seconds = 0, 0.0
@@ -65,6 +75,11 @@ class RecedingHorizon:
         return self.policy.uses_goal_flow
 
     @property
+    def uses_point_cloud(self) -> bool:
+        """Whether :meth:`act` needs the observation's depth and camera (``Observation.camera``)."""
+        return self.policy.uses_point_cloud
+
+    @property
     def needs_plan(self) -> bool:
         """True when the next :meth:`act` predicts a new chunk (the moment a planner should give a goal)."""
         return not self.queue
@@ -72,13 +87,29 @@ class RecedingHorizon:
     def act(self, obs: Observation, goal: np.ndarray | None = None, goal_flow: np.ndarray | None = None) -> np.ndarray:
         """One control step: (H, W, 3) uint8 frame + (Ds,) qpos [+ (H', W', 3) uint8 goal [+ flow-video frame,
         the same layout]] -> (Da,) action. Goal and flow frame are read only when a new chunk is planned."""
-        frame = resize_frames(obs.image[None], self.policy.image_size)[0]
-        self.history.append((frame, np.asarray(obs.qpos, dtype=np.float32)))
+        size = self.policy.image_size
+        frame = resize_frames(obs.image[None], size)[0] if size else None
+        self.history.append((frame, np.asarray(obs.qpos, dtype=np.float32), self._cloud(obs)))
+        self.steps += 1
         while len(self.history) < self.policy.obs_steps:
             self.history.appendleft(self.history[0])
         if not self.queue:
             self._replan(goal, goal_flow)
         return self.queue.popleft()
+
+    def _cloud(self, obs: Observation) -> np.ndarray | None:
+        """(N, C) point cloud of ``obs`` for a point-cloud policy (None for the others)."""
+        if not self.policy.uses_point_cloud:
+            return None
+        cam = obs.camera
+        if cam is None:
+            raise ValueError(
+                f"policy '{self.policy.name}' sees point clouds: the observation has no depth and camera "
+                "(Observation.camera; the simulator must have geometry)"
+            )
+        spec = self.policy.point_cloud
+        rgb = obs.image if spec.color else None
+        return point_cloud(cam.depth, cam.intrinsics, cam.extrinsics, spec, rgb, seed=self.seed, step=self.steps)
 
     def _image(self, frame: np.ndarray) -> torch.Tensor:
         """(H, W, 3) uint8 -> (1, 3, S, S) in [0, 1], resized as the training frames were."""
@@ -92,11 +123,14 @@ class RecedingHorizon:
                 f"policy '{self.policy.name}' (goal_flow '{self.policy.config.goal_flow}') needs the plan's "
                 "flow-video frame beside the goal; the planner gave none"
             )
-        frames = np.stack([f for f, _ in self.history])
-        images = to_tensor(frames)[None].to(self.device)  # (1, To, 3, S, S)
-        state = torch.from_numpy(np.stack([q for _, q in self.history]))[None].to(self.device)  # (1, To, Ds)
+        images = None
+        if self.policy.image_size:
+            images = to_tensor(np.stack([f for f, _, _ in self.history]))[None].to(self.device)  # (1, To, 3, S, S)
+        state = torch.from_numpy(np.stack([q for _, q, _ in self.history]))[None].to(self.device)  # (1, To, Ds)
         goal_t = self._image(goal) if self.policy.uses_goal else None
         extra = {"goal_flow": self._image(goal_flow)} if self.policy.uses_goal_flow else {}
+        if self.policy.uses_point_cloud:
+            extra["points"] = torch.from_numpy(np.stack([p for _, _, p in self.history]))[None].to(self.device)
         start = time.perf_counter()
         chunk = self.policy.predict(images, state, goal_t, generator=self.generator, **extra)[0].cpu().numpy()
         self.predict_seconds += time.perf_counter() - start

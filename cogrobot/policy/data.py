@@ -24,6 +24,13 @@ Where the goal comes from is a :class:`GoalSource` (the policy's config fields, 
   by (seed, epoch, index);
 - ``flow``: the sample also holds ``goal_flow`` (3, S, S), the flow-video frame of the same plan and
   index (for a real goal, of the plan frame closest to it).
+
+A point-cloud policy (``dp3``: ``uses_point_cloud``, its ``point_cloud`` spec) gets ``points`` (To, N, C)
+instead of images: each step's cloud (:mod:`cogrobot.data.pointcloud`: the episode file's depth and camera
+of the same camera, cropped to the workspace, farthest-point sampled with the dataset's seed) is made once,
+when the episode is added, and held in memory (float32: 100 episodes x 400 steps x 512 xyz points is
+about 0.25 GB); such a policy's ``image_size`` is None and no frames are kept. An episode file without
+depth is a one-line :class:`DataError` saying to record with ``cogrobot sim demos --geometry``.
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ from torch.utils.data import Dataset
 from cogrobot.core import Episode, PolicyBatch
 from cogrobot.core.errors import DataError
 from cogrobot.data.clips import resize_frames as clip_resize
+from cogrobot.data.pointcloud import RECORD_HINT, PointCloudSpec, point_clouds, read_depth
 from cogrobot.policy.augment import augment_goal
 from cogrobot.policy.goals import EpisodePlans, GoalCache, pick
 
@@ -97,7 +105,10 @@ class GoalSource:
 class PolicyDataset(Dataset):
     """Map-style dataset of (history, goal, chunk) samples over in-memory episodes; see the module docstring.
 
-    ``names`` name the episodes in the goal cache (needed when ``goals`` reads plans from it).
+    ``names`` name the episodes in the goal cache (needed when ``goals`` reads plans from it); ``sources``
+    name them in errors (default: "episode i").
+    ``image_size`` None keeps no frames (a policy without images); ``point_cloud`` makes each step's cloud
+    from ``depths``: per episode (depth (T, H, W), intrinsics (3, 3), extrinsics (T, 4, 4)) of the camera.
     """
 
     def __init__(
@@ -106,13 +117,16 @@ class PolicyDataset(Dataset):
         *,
         n_obs_steps: int = 2,
         horizon: int = 16,
-        image_size: int = 64,
+        image_size: int | None = 64,
         goal_horizon: int = 32,
         camera: str | None = None,
         seed: int = 0,
         with_goal: bool = True,
         goals: GoalSource | None = None,
         names: Sequence[str] | None = None,
+        point_cloud: PointCloudSpec | None = None,
+        depths: Sequence[tuple] | None = None,
+        sources: Sequence[str] | None = None,
     ):
         if not episodes:
             raise DataError("the policy dataset got no episodes")
@@ -121,12 +135,19 @@ class PolicyDataset(Dataset):
         self.n_obs_steps, self.horizon, self.image_size = n_obs_steps, horizon, image_size
         self.goal_horizon, self.seed, self.with_goal, self.epoch = goal_horizon, seed, with_goal, 0
         self.goals = goals if goals is not None and with_goal else GoalSource()
+        if with_goal and image_size is None:
+            raise ValueError("goals are frames: a dataset with goals needs an image_size")
+        self.point_cloud = point_cloud
         if names is not None and len(names) != len(episodes):
             raise ValueError(f"{len(names)} names for {len(episodes)} episodes")
+        if depths is not None and len(depths) != len(episodes):
+            raise ValueError(f"{len(depths)} depth records for {len(episodes)} episodes")
         self.names: list[str] = []
-        self.frames, self.qpos, self.actions, self.plans = [], [], [], []
+        self.frames, self.qpos, self.actions, self.plans, self.points = [], [], [], [], []
         for i, ep in enumerate(episodes):
-            self.add_episode(ep, camera, source=f"episode {i}", name=names[i] if names is not None else None)
+            name, depth = names[i] if names is not None else None, depths[i] if depths is not None else None
+            source = sources[i] if sources is not None else f"episode {i}"
+            self.add_episode(ep, camera, source=source, name=name, depth=depth)
         lengths = np.array([len(a) for a in self.actions])
         self.offsets = np.concatenate([[0], np.cumsum(lengths)])  # sample k belongs to episode searchsorted(k)
 
@@ -154,6 +175,9 @@ class PolicyDataset(Dataset):
                 return read_episode(path, camera)
             return read_episode(path, (episode_cameras(path) or [None])[0])
 
+        def depth_of(path, episode):  # the depth and camera of the camera whose frames were read
+            return read_depth(path, episode.cameras[0]) if kwargs.get("point_cloud") is not None else None
+
         paths = list(paths)
         if not paths:
             raise DataError("the policy dataset got no episode files")
@@ -167,15 +191,16 @@ class PolicyDataset(Dataset):
         for path, name in zip(paths, names):
             try:
                 episode = read(path)
-            except DataError as exc:  # e.g. damaged frame bytes, found only when the frames are decoded
+                depth = depth_of(path, episode)
+                if self is None:
+                    self = cls([episode], names=[name], depths=[depth], sources=[str(path)], **kwargs)
+                else:
+                    self.add_episode(episode, None, source=str(path), name=name, depth=depth)
+            except DataError as exc:  # damaged frame bytes (found only when decoded), no depth, an empty cloud
                 if bad is None:
                     raise
                 bad.skip(name, exc)
                 continue
-            if self is None:
-                self = cls([episode], names=[name], **kwargs)
-            else:
-                self.add_episode(episode, None, source=str(path), name=name)
         if self is None:
             raise bad.none_usable(os.path.dirname(str(paths[0])) or ".")
         self.offsets = np.concatenate([[0], np.cumsum([len(a) for a in self.actions])])
@@ -192,7 +217,12 @@ class PolicyDataset(Dataset):
             raise ValueError("a view cannot add plans the dataset did not load")
         return other
 
-    def add_episode(self, ep: Episode, camera: str | None, source: str, name: str | None = None) -> None:
+    def add_episode(
+        self, ep: Episode, camera: str | None, source: str, name: str | None = None, depth: tuple | None = None
+    ) -> None:
+        """Add one episode (its frames resized, or its point clouds made from ``depth``: see the class doc).
+
+        Raises :class:`DataError` naming ``source`` before anything is added."""
         if len(ep) == 0:
             raise DataError(f"{source}: empty episode")
         if self.actions and (
@@ -202,11 +232,27 @@ class PolicyDataset(Dataset):
                 f"{source}: action/qpos sizes {ep.action.shape[1]}/{ep.qpos.shape[1]} differ from the "
                 f"first episode's {self.actions[0].shape[1]}/{self.qpos[0].shape[1]}"
             )
-        self.frames.append(resize_frames(ep.camera(camera), self.image_size))
+        clouds = self._clouds(ep, camera, source, depth) if self.point_cloud is not None else None
+        plans = self._load_plans(name, source, len(ep)) if self.goals.uses_plans else None
+        self.frames.append(resize_frames(ep.camera(camera), self.image_size) if self.image_size else None)
+        self.points.append(clouds)
         self.qpos.append(np.asarray(ep.qpos, dtype=np.float32))
         self.actions.append(np.asarray(ep.action, dtype=np.float32))
         self.names.append(name if name is not None else source)
-        self.plans.append(self._load_plans(name, source, len(ep)) if self.goals.uses_plans else None)
+        self.plans.append(plans)
+
+    def _clouds(self, ep: Episode, camera: str | None, source: str, depth: tuple | None) -> np.ndarray:
+        """(T, N, C) float32: each step's point cloud from the episode's depth and camera (and frames: colour)."""
+        if depth is None:
+            raise DataError(f"{source}: point clouds need the episode's depth and camera poses; {RECORD_HINT}")
+        d, k, e = depth
+        if len(d) != len(ep):
+            raise DataError(f"{source}: depth has {len(d)} steps but the episode has {len(ep)}")
+        rgb = ep.camera(camera) if self.point_cloud.color else None
+        try:
+            return point_clouds(d, k, e, self.point_cloud, rgb, seed=self.seed, source=source)
+        except ValueError as exc:
+            raise DataError(str(exc)) from None
 
     def _load_plans(self, name: str | None, source: str, length: int) -> EpisodePlans:
         """The cache's plans of episode ``name``, their frames resized to the policy's size."""
@@ -289,10 +335,13 @@ class PolicyDataset(Dataset):
         hist = np.clip(np.arange(t - self.n_obs_steps + 1, t + 1), 0, length - 1)
         chunk = np.clip(np.arange(t, t + self.horizon), 0, length - 1)
         sample = {
-            "images": to_tensor(self.frames[ep][hist]),  # (To, 3, S, S)
             "state": torch.from_numpy(self.qpos[ep][hist]),  # (To, Ds)
             "actions": torch.from_numpy(self.actions[ep][chunk]),  # (Ta, Da)
         }
+        if self.frames[ep] is not None:
+            sample["images"] = to_tensor(self.frames[ep][hist])  # (To, 3, S, S)
+        if self.points[ep] is not None:
+            sample["points"] = torch.from_numpy(self.points[ep][hist])  # (To, N, C)
         if self.with_goal:
             frame, step, flow, _ = self.goal(index)
             if self.goals.augment > 0:
@@ -307,28 +356,31 @@ class PolicyDataset(Dataset):
 
 
 def collate(samples: list[dict[str, torch.Tensor]]) -> PolicyBatch:
-    """Stack samples into a :class:`PolicyBatch` (goal and goal_flow None when the samples have none)."""
+    """Stack samples into a :class:`PolicyBatch` (images, goal, goal_flow, points None when the samples have none)."""
     stack = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
     return PolicyBatch(
-        images=stack["images"],
+        images=stack.get("images"),
         state=stack["state"],
         actions=stack["actions"],
         goal=stack.get("goal"),
         goal_flow=stack.get("goal_flow"),
+        points=stack.get("points"),
     )
 
 
 def dataset_for(
     policy, episodes: Sequence[Episode] | None = None, paths: Sequence[str | os.PathLike] | None = None, **kwargs
 ) -> PolicyDataset:
-    """A dataset shaped for ``policy``: its To, Ta, image size, whether it uses a goal, its goal horizon and
-    the goal source its config asks for (:meth:`GoalSource.of`; ``goals=`` overrides it)."""
+    """A dataset shaped for ``policy``: its To, Ta, image size, whether it uses a goal, its goal horizon, the
+    goal source its config asks for (:meth:`GoalSource.of`; ``goals=`` overrides it) and, for a point-cloud
+    policy, its ``point_cloud`` spec."""
     shape = {
         "n_obs_steps": policy.obs_steps,
         "horizon": policy.action_steps,
         "image_size": policy.image_size,
         "with_goal": policy.uses_goal,
         "goal_horizon": getattr(policy.config, "goal_horizon", 1),
+        "point_cloud": policy.point_cloud if policy.uses_point_cloud else None,
         **kwargs,
     }
     if "goals" not in shape:

@@ -14,6 +14,10 @@ Shapes (B batch, To = n_obs_steps, Ta = horizon, Da/Ds action/state size, S = im
 ``diffusion-policy`` is the same class with ``uses_goal`` False: no goal encoder, no goal features
 in c, and the goal argument ignored.
 
+:class:`ActionDiffusionPolicy` (with :class:`DiffusionHeadConfig`) is the part every diffusion policy
+shares: the U-Net, the schedulers, the normalisers, the loss and the DDIM sampling given c; a subclass
+builds its encoders and its ``condition`` (``dp3`` in :mod:`cogrobot.policy.dp3`: point clouds).
+
 With ``goal_flow`` set the policy also sees the planner's predicted flow-video frame at the goal's
 index: ``channels`` stacks it beside the goal, (B, 6, S, S) into a goal encoder whose stem takes 6
 channels (one pass, pixel-aligned fusion, 9k more parameters); ``encoder`` gives it a ResNet-18 of its
@@ -40,12 +44,9 @@ class NonFiniteActionError(RuntimeError):
     """``predict`` produced NaN or infinite actions; the eval loop ends the episode as failed and counts it."""
 
 
-class DiffusionPolicyConfig(ComponentConfig):
-    """Config of the goal-free baseline; the goal-conditioned policy adds its goal encoder's fields."""
+class DiffusionHeadConfig(ComponentConfig):
+    """The action-diffusion head every diffusion policy shares: history, chunk, U-Net, noise schedule, held-out data."""
 
-    image_size: int = Field(
-        64, ge=16, description="Side of the square frames the encoders see; other sizes are resized."
-    )
     n_obs_steps: int = Field(2, ge=1, description="To: observation frames and joint states in the history.")
     horizon: int = Field(16, ge=1, description="Ta: actions in a predicted chunk, the first for the current step.")
     n_action_steps: int = Field(
@@ -60,15 +61,6 @@ class DiffusionPolicyConfig(ComponentConfig):
     step_embed_dim: int = Field(64, ge=2, description="Width of the diffusion-step embedding.")
     kernel_size: int = Field(5, ge=1, description="Temporal convolution kernel of the U-Net (odd).")
     groups: int = Field(8, ge=1, description="GroupNorm groups in the U-Net; must divide every width in down_dims.")
-    encoder_norm: Literal["group", "batch"] = Field(
-        "group",
-        description="Norm layers of the ResNet-18 encoders: 'group' replaces BatchNorm by GroupNorm, 'batch' keeps it.",
-    )
-    obs_encoder_weights: str | None = Field(
-        None,
-        description="Local safetensors file of torchvision resnet18 "
-        "weights for the observation encoder; null = random init. Never downloaded.",
-    )
     train_timesteps: int = Field(100, ge=2, description="Number of DDPM noise levels used in training.")
     inference_steps: int = Field(10, ge=1, description="DDIM denoising steps per predicted chunk.")
     beta_schedule: Literal["squaredcos_cap_v2", "linear", "scaled_linear"] = Field(
@@ -78,13 +70,6 @@ class DiffusionPolicyConfig(ComponentConfig):
         "epsilon", description="What the U-Net predicts: the noise ('epsilon') or the clean chunk ('sample')."
     )
     clip_sample: bool = Field(True, description="Clip the denoised normalised chunk to [-1, 1] at every step.")
-    crop_ratio: float = Field(
-        0.9,
-        gt=0,
-        le=1,
-        description="Augmentation: the encoders see a crop of side round(ratio * image_size), at a random place "
-        "per frame in training and in the centre at inference (Diffusion Policy's random crop); 1 = no crop.",
-    )
     val_fraction: float = Field(
         0.0,
         ge=0,
@@ -124,6 +109,31 @@ class DiffusionPolicyConfig(ComponentConfig):
         if bad:
             raise ValueError(f"groups ({v}) must divide every width in down_dims; it does not divide {bad}")
         return v
+
+
+class DiffusionPolicyConfig(DiffusionHeadConfig):
+    """Config of the goal-free baseline: the head and a ResNet-18 over the frames; the goal-conditioned policy adds
+    its goal encoder's fields."""
+
+    image_size: int = Field(
+        64, ge=16, description="Side of the square frames the encoders see; other sizes are resized."
+    )
+    encoder_norm: Literal["group", "batch"] = Field(
+        "group",
+        description="Norm layers of the ResNet-18 encoders: 'group' replaces BatchNorm by GroupNorm, 'batch' keeps it.",
+    )
+    obs_encoder_weights: str | None = Field(
+        None,
+        description="Local safetensors file of torchvision resnet18 "
+        "weights for the observation encoder; null = random init. Never downloaded.",
+    )
+    crop_ratio: float = Field(
+        0.9,
+        gt=0,
+        le=1,
+        description="Augmentation: the encoders see a crop of side round(ratio * image_size), at a random place "
+        "per frame in training and in the centre at inference (Diffusion Policy's random crop); 1 = no crop.",
+    )
 
 
 class GoalDiffusionConfig(DiffusionPolicyConfig):
@@ -201,23 +211,119 @@ TINY = {
 }
 
 
-class GoalDiffusionPolicy(GoalPolicy):
+class ActionDiffusionPolicy(GoalPolicy):
+    """The shared model base: a condition vector c (B, Dc) from a subclass's :meth:`condition`, and the FiLM
+    1-D U-Net that denoises normalised action chunks given c (training loss, DDIM sampling), with the
+    action/state normalisers. A subclass builds its encoders, then calls :meth:`init_head` with its Dc."""
+
+    _interface = True
+    #: From this many ``predict`` calls on, the denoiser runs through a TorchScript trace (the same kernels,
+    #: about half the time of an eager step at batch 1 on a CPU; tracing costs about a second, once); None: never.
+    trace_denoiser_after: int | None = 2
+
+    def init_head(self, cond_dim: int) -> None:
+        """The denoiser for a condition of ``cond_dim`` features, the normalisers and the noise schedulers."""
+        try:
+            from diffusers import DDIMScheduler, DDPMScheduler
+        except ImportError as exc:  # pragma: no cover - diffusers is a core dependency
+            raise ImportError("the diffusion policies need diffusers: pip install 'diffusers>=0.30'") from exc
+        cfg = self.config
+        self.cond_dim = cond_dim
+        self.denoiser = TemporalUnet1d(
+            self.action_dim, cond_dim, tuple(cfg.down_dims), cfg.step_embed_dim, cfg.kernel_size, cfg.groups
+        )
+        self.action_norm = MinMaxNormalizer(self.action_dim)
+        self.state_norm = MinMaxNormalizer(self.state_dim)
+        sched = dict(
+            num_train_timesteps=cfg.train_timesteps,
+            beta_schedule=cfg.beta_schedule,
+            prediction_type=cfg.prediction_type,
+            clip_sample=cfg.clip_sample,
+        )
+        self.train_scheduler = DDPMScheduler(**sched)
+        self.sample_scheduler = DDIMScheduler(**sched)
+        self._chunks = 0  # predict calls so far (see trace_denoiser_after)
+
+    @property
+    def obs_steps(self) -> int:
+        return self.config.n_obs_steps
+
+    @property
+    def action_steps(self) -> int:
+        return self.config.horizon
+
+    def set_normalizer(self, stats: dict[str, torch.Tensor]) -> None:
+        missing = {"action_min", "action_max", "state_min", "state_max"} - stats.keys()
+        if missing:
+            raise ValueError(f"set_normalizer needs {sorted(missing)}")
+        self.action_norm.fit(stats["action_min"], stats["action_max"])
+        self.state_norm.fit(stats["state_min"], stats["state_max"])
+
+    def check_actions(self, actions: torch.Tensor) -> None:
+        if actions.ndim != 3 or actions.shape[1:] != (self.config.horizon, self.action_dim):
+            raise ValueError(
+                f"actions must be (B, {self.config.horizon}, {self.action_dim}), got {tuple(actions.shape)}"
+            )
+
+    def diffusion_loss(
+        self, cond: torch.Tensor, actions: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """c (B, Dc), raw actions (B, Ta, Da) -> the denoising loss of a noised chunk at a random level."""
+        clean = self.action_norm.normalize(actions)  # (B, Ta, Da) in [-1, 1]
+        rng_device = clean.device if generator is None else generator.device  # a CPU generator may drive CUDA data
+        noise = torch.randn(clean.shape, generator=generator, device=rng_device, dtype=clean.dtype).to(clean.device)
+        steps = torch.randint(0, self.config.train_timesteps, (clean.shape[0],), generator=generator, device=rng_device)
+        steps = steps.to(clean.device)
+        noisy = self.train_scheduler.add_noise(clean, noise, steps)
+        pred = self.denoiser(noisy, steps, cond)
+        target = noise if self.config.prediction_type == "epsilon" else clean
+        return F.mse_loss(pred, target)
+
+    def sample(
+        self, cond: torch.Tensor, inputs: tuple[torch.Tensor, ...], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """c (B, Dc) -> (B, Ta, Da) raw actions by DDIM from Gaussian noise; NonFiniteActionError on NaN/inf
+        (saying whether ``inputs``, the tensors c was made from, were already non-finite)."""
+        b = cond.shape[0]
+        x = torch.randn(
+            (b, self.config.horizon, self.action_dim),
+            generator=generator,
+            dtype=cond.dtype,
+            device="cpu" if generator is None else generator.device,
+        ).to(cond.device)
+        sched = self.sample_scheduler
+        sched.set_timesteps(self.config.inference_steps, device=cond.device)
+        steps = sched.timesteps
+        # The FiLM parameters depend on (t, c) only: those of every step, in one batch of len(steps) * B rows.
+        mods = self.denoiser.modulations(steps.repeat_interleave(b), cond.repeat(len(steps), 1))
+        self._chunks += 1
+        trace = self.trace_denoiser_after is not None and self._chunks > self.trace_denoiser_after
+        denoise = self.denoiser.traced_denoise if trace else self.denoiser.denoise
+        for i, t in enumerate(steps):
+            rows = slice(i * b, (i + 1) * b)
+            eps = denoise(x, [(gain[rows], shift[rows]) for gain, shift in mods])
+            x = sched.step(eps, t, x, generator=generator).prev_sample
+        actions = self.action_norm.unnormalize(x)
+        if not torch.isfinite(actions).all():
+            bad = (~torch.isfinite(actions)).sum().item()
+            inputs_ok = all(bool(torch.isfinite(x).all()) for x in inputs)
+            raise NonFiniteActionError(
+                f"policy '{self.name}' predicted {bad} non-finite action values "
+                f"({'inputs finite' if inputs_ok else 'inputs already contain NaN/inf'})"
+            )
+        return actions
+
+
+class GoalDiffusionPolicy(ActionDiffusionPolicy):
     """Goal-conditioned diffusion policy: two ResNet-18 encoders (history, goal) + FiLM 1-D U-Net denoiser."""
 
     name = "goal-diffusion"
     Config = GoalDiffusionConfig
     test_params = TINY
     with_goal = True
-    #: From this many ``predict`` calls on, the denoiser runs through a TorchScript trace (the same kernels,
-    #: about half the time of an eager step at batch 1 on a CPU; tracing costs about a second, once); None: never.
-    trace_denoiser_after: int | None = 2
 
     def __init__(self, config=None, *, action_dim: int = 14, state_dim: int = 14):
         super().__init__(config, action_dim=action_dim, state_dim=state_dim)
-        try:
-            from diffusers import DDIMScheduler, DDPMScheduler
-        except ImportError as exc:  # pragma: no cover - diffusers is a core dependency
-            raise ImportError("the diffusion policies need diffusers: pip install 'diffusers>=0.30'") from exc
         cfg = self.config
         self.obs_encoder = ResNet18Encoder(cfg.encoder_norm, cfg.obs_encoder_weights, "obs_encoder_weights")
         flow = getattr(cfg, "goal_flow", "none") if self.with_goal else "none"
@@ -230,21 +336,7 @@ class GoalDiffusionPolicy(GoalPolicy):
         )
         self.flow_encoder = ResNet18Encoder(cfg.encoder_norm) if flow == "encoder" else None
         goal_feats = (FEATURE_DIM if self.with_goal else 0) + (FEATURE_DIM if self.flow_encoder is not None else 0)
-        self.cond_dim = cfg.n_obs_steps * (FEATURE_DIM + state_dim) + goal_feats
-        self.denoiser = TemporalUnet1d(
-            action_dim, self.cond_dim, tuple(cfg.down_dims), cfg.step_embed_dim, cfg.kernel_size, cfg.groups
-        )
-        self.action_norm = MinMaxNormalizer(action_dim)
-        self.state_norm = MinMaxNormalizer(state_dim)
-        sched = dict(
-            num_train_timesteps=cfg.train_timesteps,
-            beta_schedule=cfg.beta_schedule,
-            prediction_type=cfg.prediction_type,
-            clip_sample=cfg.clip_sample,
-        )
-        self.train_scheduler = DDPMScheduler(**sched)
-        self.sample_scheduler = DDIMScheduler(**sched)
-        self._chunks = 0  # predict calls so far (see trace_denoiser_after)
+        self.init_head(cfg.n_obs_steps * (FEATURE_DIM + state_dim) + goal_feats)
 
     @property
     def uses_goal(self) -> bool:
@@ -255,23 +347,8 @@ class GoalDiffusionPolicy(GoalPolicy):
         return self.with_goal and self.config.goal_flow != "none"
 
     @property
-    def obs_steps(self) -> int:
-        return self.config.n_obs_steps
-
-    @property
-    def action_steps(self) -> int:
-        return self.config.horizon
-
-    @property
     def image_size(self) -> int:
         return self.config.image_size
-
-    def set_normalizer(self, stats: dict[str, torch.Tensor]) -> None:
-        missing = {"action_min", "action_max", "state_min", "state_max"} - stats.keys()
-        if missing:
-            raise ValueError(f"set_normalizer needs {sorted(missing)}")
-        self.action_norm.fit(stats["action_min"], stats["action_max"])
-        self.state_norm.fit(stats["state_min"], stats["state_max"])
 
     # ------------------------------------------------------------------ conditioning
     def _resized(self, images: torch.Tensor) -> torch.Tensor:
@@ -341,25 +418,13 @@ class GoalDiffusionPolicy(GoalPolicy):
 
     # ------------------------------------------------------------------ training
     def loss(self, batch: PolicyBatch, *, generator: torch.Generator | None = None) -> torch.Tensor:
-        actions = batch.actions
-        if actions.ndim != 3 or actions.shape[1:] != (self.config.horizon, self.action_dim):
-            raise ValueError(
-                f"actions must be (B, {self.config.horizon}, {self.action_dim}), got {tuple(actions.shape)}"
-            )
+        self.check_actions(batch.actions)
         goal = batch.goal if self.with_goal else None
         flow = batch.goal_flow if self.uses_goal_flow else None
         cond = self.condition(
             batch.images, batch.state, goal, goal_flow=flow, augment=self.training, generator=generator
         )
-        clean = self.action_norm.normalize(actions)  # (B, Ta, Da) in [-1, 1]
-        rng_device = clean.device if generator is None else generator.device  # a CPU generator may drive CUDA data
-        noise = torch.randn(clean.shape, generator=generator, device=rng_device, dtype=clean.dtype).to(clean.device)
-        steps = torch.randint(0, self.config.train_timesteps, (clean.shape[0],), generator=generator, device=rng_device)
-        steps = steps.to(clean.device)
-        noisy = self.train_scheduler.add_noise(clean, noise, steps)
-        pred = self.denoiser(noisy, steps, cond)
-        target = noise if self.config.prediction_type == "epsilon" else clean
-        return F.mse_loss(pred, target)
+        return self.diffusion_loss(cond, batch.actions, generator)
 
     # ------------------------------------------------------------------ inference
     @torch.inference_mode()
@@ -370,42 +435,18 @@ class GoalDiffusionPolicy(GoalPolicy):
         goal: torch.Tensor | None = None,
         *,
         goal_flow: torch.Tensor | None = None,
+        points: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """(B, To, 3, H, W), (B, To, Ds), goal [, goal_flow] -> (B, Ta, Da); raises NonFiniteActionError on NaN/inf."""
+        """(B, To, 3, H, W), (B, To, Ds), goal [, goal_flow] -> (B, Ta, Da); raises NonFiniteActionError on NaN/inf.
+
+        ``points`` is ignored (these policies see images)."""
         if not self.uses_goal_flow:
             goal_flow = None
         if not self.with_goal:
             goal = None
         cond = self.condition(images, state, goal, goal_flow=goal_flow)
-        b = cond.shape[0]
-        x = torch.randn(
-            (b, self.config.horizon, self.action_dim),
-            generator=generator,
-            dtype=cond.dtype,
-            device="cpu" if generator is None else generator.device,
-        ).to(cond.device)
-        sched = self.sample_scheduler
-        sched.set_timesteps(self.config.inference_steps, device=cond.device)
-        steps = sched.timesteps
-        # The FiLM parameters depend on (t, c) only: those of every step, in one batch of len(steps) * B rows.
-        mods = self.denoiser.modulations(steps.repeat_interleave(b), cond.repeat(len(steps), 1))
-        self._chunks += 1
-        trace = self.trace_denoiser_after is not None and self._chunks > self.trace_denoiser_after
-        denoise = self.denoiser.traced_denoise if trace else self.denoiser.denoise
-        for i, t in enumerate(steps):
-            rows = slice(i * b, (i + 1) * b)
-            eps = denoise(x, [(gain[rows], shift[rows]) for gain, shift in mods])
-            x = sched.step(eps, t, x, generator=generator).prev_sample
-        actions = self.action_norm.unnormalize(x)
-        if not torch.isfinite(actions).all():
-            bad = (~torch.isfinite(actions)).sum().item()
-            inputs_ok = bool(torch.isfinite(images).all() and torch.isfinite(state).all())
-            raise NonFiniteActionError(
-                f"policy '{self.name}' predicted {bad} non-finite action values "
-                f"({'inputs finite' if inputs_ok else 'inputs already contain NaN/inf'})"
-            )
-        return actions
+        return self.sample(cond, (images, state), generator)
 
 
 class DiffusionPolicy(GoalDiffusionPolicy):

@@ -55,10 +55,11 @@ def open_loop_error(policy, dataset, samples: int = 32, seed: int = 0, batch: in
     for lo in range(0, len(idx), batch):
         b = collate([dataset[int(i)] for i in idx[lo : lo + batch]])
         goal = b.goal.to(device) if b.goal is not None else None
+        images = b.images.to(device) if b.images is not None else None
         extra = {"goal_flow": b.goal_flow.to(device)} if b.goal_flow is not None else {}
-        pred = policy.predict(
-            b.images.to(device), b.state.to(device), goal, generator=torch.Generator().manual_seed(seed), **extra
-        )
+        if b.points is not None:
+            extra["points"] = b.points.to(device)
+        pred = policy.predict(images, b.state.to(device), goal, generator=torch.Generator().manual_seed(seed), **extra)
         err = (policy.action_norm.normalize(pred) - policy.action_norm.normalize(b.actions.to(device))) ** 2
         total, count = total + err.sum().item(), count + err.numel()
     policy.train(was_training)
@@ -226,6 +227,7 @@ def train_policy(
                 "camera": config.data.camera,
                 "goal_horizon": dataset.goal_horizon if dataset.with_goal else None,
                 "goals": goals_record(dataset) if dataset.with_goal else None,
+                "point_cloud": vars(dataset.point_cloud) if dataset.point_cloud is not None else None,
                 "normalizer": {k: v.tolist() for k, v in dataset.stats().items()},
             },
         )

@@ -213,15 +213,23 @@ def check_policy(name: str, registry: Registry) -> None:
     )
     g = torch.Generator().manual_seed(0)
     to, ta, s = pol.obs_steps, pol.action_steps, pol.image_size
-    images = torch.rand(2, to, 3, s, s, generator=g)
+    images = torch.rand(2, to, 3, s, s, generator=g) if s else None  # None: a policy without images
     state = torch.rand(2, to, STATE_DIM, generator=g) * 2 - 1
     goal = torch.rand(2, 3, s, s, generator=g) if pol.uses_goal else None
     actions = torch.rand(2, ta, STATE_DIM, generator=g) * 2 - 1
     flow = torch.rand(2, 3, s, s, generator=g) if pol.uses_goal_flow else None  # a flow-video frame
-    loss = pol.loss(PolicyBatch(images, state, actions, goal, goal_flow=flow))
+    points = None
+    if pol.uses_point_cloud:  # clouds inside the policy's workspace box, as cogrobot.data.pointcloud makes them
+        spec = pol.point_cloud
+        lo, hi = torch.tensor(spec.workspace[:3]), torch.tensor(spec.workspace[3:])
+        points = torch.rand(2, to, spec.num_points, spec.channels, generator=g)
+        points[..., :3] = lo + points[..., :3] * (hi - lo)
+    loss = pol.loss(PolicyBatch(images, state, actions, goal, goal_flow=flow, points=points))
     assert loss.ndim == 0 and torch.isfinite(loss)
     loss.backward()
     extra = {"goal_flow": flow} if flow is not None else {}
+    if points is not None:
+        extra["points"] = points
 
     def outputs(p):
         p.reset()
