@@ -128,14 +128,14 @@ def test_the_dataset_prepares_each_steps_cloud_once_from_the_recorded_depth(tmp_
 
 @pytest.fixture(scope="module")
 def aloha_demos(tmp_path_factory):
-    """Two ALOHA transfer-cube demonstrations at 16 px with geometry (about 10 s on a busy 2-core machine)."""
+    """One ALOHA transfer-cube demonstration (310 steps) at 16 px with geometry (about 5 s on a busy 2-core machine)."""
     from cogrobot.plugins.sim_aloha import AlohaSim
     from cogrobot.sim.demos import generate_demos
 
     out = tmp_path_factory.mktemp("dp3-demos")
     sim = AlohaSim({"image_size": 16})
     try:
-        generate_demos(sim, 2, out, first_seed=4, progress=False, geometry=True)
+        generate_demos(sim, 1, out, first_seed=4, progress=False, geometry=True)
     finally:
         sim.close()
     return out
@@ -148,7 +148,7 @@ def test_train_policy_dp3_on_demos_with_geometry_then_eval_in_closed_loop(aloha_
     assert result.exit_code == 0, result.output
     out = run / "train" / "policy"
     data = json.loads((out / "data.json").read_text())
-    assert data["files"] == 2 and data["goals"] is None and data["point_cloud"]["num_points"] == 32
+    assert data["files"] == 1 and data["goals"] is None and data["point_cloud"]["num_points"] == 32
     assert np.isfinite(json.loads((out / "open_loop.json").read_text())["open_loop_mse"])
 
     ev = ["eval", "--sim", "aloha", "--task", "transfer-cube", "--policy", str(run), "--seeds", "1", "--runs", "1"]
@@ -159,3 +159,39 @@ def test_train_policy_dp3_on_demos_with_geometry_then_eval_in_closed_loop(aloha_
     (episode,) = summary["episodes_detail"]
     assert episode["steps"] == 5 and episode["reason"] == "no success within 5 steps", episode
     assert summary["seconds_per_step"]["policy"] > 0
+
+
+def test_eval_refuses_a_simulator_without_depth_before_any_episode(tmp_path):
+    from cogrobot.control.closed_loop import EvalSpec
+    from cogrobot.registry import BUILTIN_MODULES, Registry
+
+    registry = Registry(builtins=(*BUILTIN_MODULES, "closed_loop_plugins"), entry_points=False)  # tests/: push-line
+    reg = get_registry()
+    checkpoint.save(reg.build("policy", "dp3", reg.get("policy", "dp3").test_params), tmp_path / "model")
+    spec = EvalSpec("push-line", {}, str(tmp_path / "model"))
+    with pytest.raises(ConfigError, match="policy 'dp3' sees point clouds, but simulator 'push-line' renders no depth"):
+        spec.build(registry)
+
+
+def test_the_controller_makes_each_steps_cloud_from_the_observation_camera():
+    from cogrobot.core import Observation
+    from cogrobot.core.types import CameraGeometry
+    from cogrobot.policy.control import RecedingHorizon
+
+    policy = build(workspace=SYNTHETIC_BOX)
+    geo = synthetic_geometry(3, 16)
+    cams = [
+        CameraGeometry(geo.depth["top"][t], geo.body["top"][t], geo.intrinsics["top"], geo.extrinsics["top"][t])
+        for t in range(3)
+    ]
+    ctrl = RecedingHorizon(policy, seed=5)
+    assert ctrl.uses_point_cloud
+    frame = np.zeros((16, 16, 3), np.uint8)
+    action = ctrl.act(Observation(frame, np.zeros(DS, np.float32), camera=cams[0]))
+    assert action.shape == (DA,) and np.isfinite(action).all() and ctrl.predictions == 1
+    ctrl.act(Observation(frame, np.zeros(DS, np.float32), camera=cams[1]))
+    stored = geo.depth["top"][:2].astype(np.float16)  # as an episode file holds the depth the training read
+    want = point_clouds(stored, geo.intrinsics["top"], geo.extrinsics["top"][:2], policy.point_cloud, seed=5)
+    np.testing.assert_array_equal(np.stack([p for _, _, p in ctrl.history]), want)  # as the training data makes them
+    with pytest.raises(ValueError, match="policy 'dp3' sees point clouds: the observation has no depth and camera"):
+        ctrl.act(Observation(frame, np.zeros(DS, np.float32)))

@@ -109,7 +109,8 @@ class RecedingHorizon:
             )
         spec = self.policy.point_cloud
         rgb = obs.image if spec.color else None
-        return point_cloud(cam.depth, cam.intrinsics, cam.extrinsics, spec, rgb, seed=self.seed, step=self.steps)
+        depth = np.asarray(cam.depth, np.float16)  # rounded as the episode files store it, so as in training
+        return point_cloud(depth, cam.intrinsics, cam.extrinsics, spec, rgb, seed=self.seed, step=self.steps)
 
     def _image(self, frame: np.ndarray) -> torch.Tensor:
         """(H, W, 3) uint8 -> (1, 3, S, S) in [0, 1], resized as the training frames were."""

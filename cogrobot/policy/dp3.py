@@ -34,7 +34,8 @@ class DP3Config(DiffusionHeadConfig):
     workspace: list[float] = Field(
         list(DEFAULT_WORKSPACE),
         description="Crop box of the point clouds in world metres: [x_min, y_min, z_min, x_max, y_max, z_max]. The "
-        "default is the ALOHA scene's table (top at z = 0, cropped away) and the space above it; set it per scene.",
+        "default is the ALOHA scene's table (top at z = 0, cropped away) and the space above it; set it per scene "
+        "(robosuite's two-arm tasks: [-0.45, -0.7, 0.81, 0.45, 0.7, 1.6], their table top is z = 0.8).",
     )
     color: bool = Field(
         False, description="Points carry their pixel's RGB (xyzrgb, 'point cloud w/ colour'); else xyz."
