@@ -383,10 +383,6 @@ plugins:
   class: DiffusionPolicy
   version: 0.1.0
   config:
-    image_size:
-      type: int
-      default: 64
-      description: Side of the square frames the encoders see; other sizes are resized.
     n_obs_steps:
       type: int
       default: 2
@@ -418,16 +414,6 @@ plugins:
       type: int
       default: 8
       description: GroupNorm groups in the U-Net; must divide every width in down_dims.
-    encoder_norm:
-      type: Literal['group', 'batch']
-      default: group
-      description: 'Norm layers of the ResNet-18 encoders: ''group'' replaces BatchNorm by GroupNorm,
-        ''batch'' keeps it.'
-    obs_encoder_weights:
-      type: str | None
-      default: null
-      description: Local safetensors file of torchvision resnet18 weights for the observation encoder;
-        null = random init. Never downloaded.
     train_timesteps:
       type: int
       default: 100
@@ -448,28 +434,141 @@ plugins:
       type: bool
       default: true
       description: Clip the denoised normalised chunk to [-1, 1] at every step.
-    crop_ratio:
-      type: float
-      default: 0.9
-      description: 'Augmentation: the encoders see a crop of side round(ratio * image_size), at a random
-        place per frame in training and in the centre at inference (Diffusion Policy''s random crop);
-        1 = no crop.'
     val_fraction:
       type: float
       default: 0.0
       description: 'Training: fraction of the episode files held out (split by name with data.seed, as
         ''cogrobot data prepare'' splits) and scored by open-loop action error every train.eval_every
         steps; the normalisers are fitted on the rest. 0 = train on every episode.'
+    image_size:
+      type: int
+      default: 64
+      description: Side of the square frames the encoders see; other sizes are resized.
+    encoder_norm:
+      type: Literal['group', 'batch']
+      default: group
+      description: 'Norm layers of the ResNet-18 encoders: ''group'' replaces BatchNorm by GroupNorm,
+        ''batch'' keeps it.'
+    obs_encoder_weights:
+      type: str | None
+      default: null
+      description: Local safetensors file of torchvision resnet18 weights for the observation encoder;
+        null = random init. Never downloaded.
+    crop_ratio:
+      type: float
+      default: 0.9
+      description: 'Augmentation: the encoders see a crop of side round(ratio * image_size), at a random
+        place per frame in training and in the centre at inference (Diffusion Policy''s random crop);
+        1 = no crop.'
+- kind: policy
+  name: dp3
+  module: cogrobot.policy.dp3
+  class: DP3Policy
+  version: 0.1.0
+  config:
+    n_obs_steps:
+      type: int
+      default: 2
+      description: 'To: observation frames and joint states in the history.'
+    horizon:
+      type: int
+      default: 16
+      description: 'Ta: actions in a predicted chunk, the first for the current step.'
+    n_action_steps:
+      type: int
+      default: 8
+      description: Actions of each chunk executed before replanning (receding horizon).
+    down_dims:
+      type: list[int]
+      default:
+      - 64
+      - 128
+      description: U-Net width per level; each level but the last halves the chunk, so horizon must be
+        divisible by 2**(len(down_dims)-1).
+    step_embed_dim:
+      type: int
+      default: 64
+      description: Width of the diffusion-step embedding.
+    kernel_size:
+      type: int
+      default: 5
+      description: Temporal convolution kernel of the U-Net (odd).
+    groups:
+      type: int
+      default: 8
+      description: GroupNorm groups in the U-Net; must divide every width in down_dims.
+    train_timesteps:
+      type: int
+      default: 100
+      description: Number of DDPM noise levels used in training.
+    inference_steps:
+      type: int
+      default: 10
+      description: DDIM denoising steps per predicted chunk.
+    beta_schedule:
+      type: Literal['squaredcos_cap_v2', 'linear', 'scaled_linear']
+      default: squaredcos_cap_v2
+      description: diffusers beta schedule of the noise levels.
+    prediction_type:
+      type: Literal['epsilon', 'sample']
+      default: sample
+      description: 'What the U-Net predicts: the clean chunk (''sample'', DP3''s choice) or the noise
+        (''epsilon'').'
+    clip_sample:
+      type: bool
+      default: true
+      description: Clip the denoised normalised chunk to [-1, 1] at every step.
+    val_fraction:
+      type: float
+      default: 0.0
+      description: 'Training: fraction of the episode files held out (split by name with data.seed, as
+        ''cogrobot data prepare'' splits) and scored by open-loop action error every train.eval_every
+        steps; the normalisers are fitted on the rest. 0 = train on every episode.'
+    num_points:
+      type: int
+      default: 512
+      description: 'N: points per step after farthest-point sampling (DP3: 512).'
+    workspace:
+      type: list[float]
+      default:
+      - -0.6
+      - 0.2
+      - 0.01
+      - 0.6
+      - 1.0
+      - 0.8
+      description: 'Crop box of the point clouds in world metres: [x_min, y_min, z_min, x_max, y_max,
+        z_max]. The default is the ALOHA scene''s table (top at z = 0, cropped away) and the space above
+        it; set it per scene (robosuite''s two-arm tasks: [-0.45, -0.7, 0.81, 0.45, 0.7, 1.6], their table
+        top is z = 0.8).'
+    color:
+      type: bool
+      default: false
+      description: Points carry their pixel's RGB (xyzrgb, 'point cloud w/ colour'); else xyz.
+    encoder_dims:
+      type: list[int]
+      default:
+      - 64
+      - 128
+      - 256
+      description: Widths of the per-point MLP (each Linear-LayerNorm-ReLU).
+    point_feature_dim:
+      type: int
+      default: 64
+      description: The max-pooled cloud's feature size after the projection.
+    state_mlp_dims:
+      type: list[int]
+      default:
+      - 64
+      - 64
+      description: MLP over the normalised joint state (ReLU between layers, DP3's 64-64); [] = the state
+        as is.
 - kind: policy
   name: goal-diffusion
   module: cogrobot.policy.model
   class: GoalDiffusionPolicy
   version: 0.1.0
   config:
-    image_size:
-      type: int
-      default: 64
-      description: Side of the square frames the encoders see; other sizes are resized.
     n_obs_steps:
       type: int
       default: 2
@@ -501,16 +600,6 @@ plugins:
       type: int
       default: 8
       description: GroupNorm groups in the U-Net; must divide every width in down_dims.
-    encoder_norm:
-      type: Literal['group', 'batch']
-      default: group
-      description: 'Norm layers of the ResNet-18 encoders: ''group'' replaces BatchNorm by GroupNorm,
-        ''batch'' keeps it.'
-    obs_encoder_weights:
-      type: str | None
-      default: null
-      description: Local safetensors file of torchvision resnet18 weights for the observation encoder;
-        null = random init. Never downloaded.
     train_timesteps:
       type: int
       default: 100
@@ -531,18 +620,32 @@ plugins:
       type: bool
       default: true
       description: Clip the denoised normalised chunk to [-1, 1] at every step.
-    crop_ratio:
-      type: float
-      default: 0.9
-      description: 'Augmentation: the encoders see a crop of side round(ratio * image_size), at a random
-        place per frame in training and in the centre at inference (Diffusion Policy''s random crop);
-        1 = no crop.'
     val_fraction:
       type: float
       default: 0.0
       description: 'Training: fraction of the episode files held out (split by name with data.seed, as
         ''cogrobot data prepare'' splits) and scored by open-loop action error every train.eval_every
         steps; the normalisers are fitted on the rest. 0 = train on every episode.'
+    image_size:
+      type: int
+      default: 64
+      description: Side of the square frames the encoders see; other sizes are resized.
+    encoder_norm:
+      type: Literal['group', 'batch']
+      default: group
+      description: 'Norm layers of the ResNet-18 encoders: ''group'' replaces BatchNorm by GroupNorm,
+        ''batch'' keeps it.'
+    obs_encoder_weights:
+      type: str | None
+      default: null
+      description: Local safetensors file of torchvision resnet18 weights for the observation encoder;
+        null = random init. Never downloaded.
+    crop_ratio:
+      type: float
+      default: 0.9
+      description: 'Augmentation: the encoders see a crop of side round(ratio * image_size), at a random
+        place per frame in training and in the centre at inference (Diffusion Policy''s random crop);
+        1 = no crop.'
     goal_encoder_weights:
       type: str | None
       default: null
