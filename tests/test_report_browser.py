@@ -59,10 +59,10 @@ def test_every_image_decodes_in_chromium(report, tmp_path):
 
 def test_screenshot_shows_the_page(report, tmp_path):
     shot = tmp_path / "shot.png"
-    out = chromium(tmp_path, "--window-size=1000,1400", "--hide-scrollbars", f"--screenshot={shot}", report.as_uri())
+    out = chromium(tmp_path, "--window-size=1000,2400", "--hide-scrollbars", f"--screenshot={shot}", report.as_uri())
     assert out.returncode == 0 and shot.is_file(), out.stderr[-2000:]
     img = np.asarray(Image.open(shot).convert("RGB"))
-    assert img.shape[:2] == (1400, 1000)
+    assert img.shape[:2] == (2400, 1000)  # tall enough for the metrics, every stage's curve and the samples
     # not blank: text, the plot and the animations' colours (the squares' orange, the scene's dark blue)
     assert img.std() > 20 and len(np.unique(img.reshape(-1, 3), axis=0)) > 50
     orange = np.all(np.abs(img.astype(int) - (230, 180, 40)) < 30, axis=-1)
