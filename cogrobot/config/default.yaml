@@ -1,6 +1,6 @@
 # The embedded default run (`make demo`, or `cogrobot run` without --config): the whole flow-guided
-# video experiment, small enough for a 2-core CPU (19 minutes measured on about one loaded core, session 5;
-# session 4's idle 2-core machine ran the previous default in 8). Every size is a config value: the paper's
+# video experiment, small enough for a 2-core CPU (14 minutes on a nearly idle 2-core machine, 19 on about
+# one loaded core; docs/results.md). Every size is a config value: the paper's
 # scale (256x256 frames, CogVideoX-2B, thousands of steps) is another config, not other code.
 name: demo
 output_dir: runs
