@@ -7,8 +7,8 @@ import pytest
 
 from cogrobot.core.errors import DataError
 from cogrobot.data.episodes import write_episode
-from cogrobot.data.geometry import write_episode_with_geometry
-from cogrobot.data.pointcloud import PointCloudSpec, point_cloud, point_clouds, read_depth
+from cogrobot.data.geometry import read_depth, write_episode_with_geometry
+from cogrobot.data.pointcloud import PointCloudSpec, point_cloud, point_clouds
 from cogrobot.data.synthetic import synthetic_episode, synthetic_geometry
 
 S, F = 16, 10.0  # image side, focal length in pixels

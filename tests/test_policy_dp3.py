@@ -14,8 +14,8 @@ from cogrobot.cli import main
 from cogrobot.core import PolicyBatch
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.data.episodes import BadEpisodes, write_episode
-from cogrobot.data.geometry import write_episode_with_geometry
-from cogrobot.data.pointcloud import point_clouds, read_depth
+from cogrobot.data.geometry import read_depth, write_episode_with_geometry
+from cogrobot.data.pointcloud import point_clouds
 from cogrobot.data.synthetic import synthetic_episode, synthetic_geometry
 from cogrobot.policy.data import collate, dataset_for
 from cogrobot.registry import get_registry

@@ -20,7 +20,8 @@ float16's range). What a real robot could also record (depth, calibrated cameras
 under ``geometry/``. Image-sized arrays are gzip-compressed in chunks of 8 steps (HDF5's byte
 shuffle filter makes these arrays larger, so it is off).
 
-Episodes without these keys load as before (:func:`has_geometry` says whether a file has them);
+Episodes without these keys load as before (:func:`has_geometry` says whether a file has them;
+:func:`read_depth` reads the depth and camera keys alone, for point clouds);
 :func:`read_episode` ignores them, and LeRobot export and the importers carry the RGB episode only.
 """
 
@@ -41,6 +42,8 @@ VERSION = 1
 STEPS_PER_CHUNK = 8
 DEPTH, CAMERAS, SEGMENTATION = "observations/depth", "observations/cameras", "geometry/segmentation"
 POSE, NAMES = "geometry/body_pose", "geometry/body_names"
+#: What to do about an episode without these keys.
+RECORD_HINT = "record the demonstrations with `cogrobot sim demos --geometry`"
 
 
 def write_geometry(f, geometry: EpisodeGeometry, compression: int = 4, source: str = "mujoco") -> None:
@@ -103,9 +106,7 @@ def require_geometry(path: str | os.PathLike, camera: str, who: str) -> None:
         return
     cams = geometry_cameras(path) if has_geometry(path) else []
     which = f" for camera '{camera}' (cameras with geometry: {', '.join(cams)})" if cams else ""
-    raise DataError(
-        f"{path}: {who} needs the scene geometry{which}; record the demonstrations with `cogrobot sim demos --geometry`"
-    )
+    raise DataError(f"{path}: {who} needs the scene geometry{which}; {RECORD_HINT}")
 
 
 def geometry_cameras(path: str | os.PathLike) -> list[str]:
@@ -170,3 +171,38 @@ def read_geometry(
         raise DataError(f"{path}: corrupt or incomplete geometry: {' '.join(str(exc).split())[:200]}") from None
     geo.validate(source=str(path))
     return geo
+
+
+def read_depth(path: str | os.PathLike, camera: str | None = None, who: str = "point clouds"):
+    """(depth (T, H, W) float32, intrinsics (3, 3), extrinsics (T, 4, 4)) of ``camera`` (None: the first with depth).
+
+    Reads only the depth and camera keys. An episode without them is a one-line :class:`DataError`
+    naming the file and saying how to record them (``who`` says what needs them).
+    """
+    import h5py
+
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            cams = list(f[DEPTH]) if DEPTH in f else []
+            if not cams:
+                raise DataError(f"{path}: no depth images ({who} need depth and camera poses); {RECORD_HINT}")
+            cam = camera or cams[0]
+            if cam not in cams:
+                raise DataError(
+                    f"{path}: no depth for camera '{cam}' ({who}); cameras with depth: {', '.join(cams)}; {RECORD_HINT}"
+                )
+            depth = np.asarray(f[f"{DEPTH}/{cam}"][()], dtype=np.float32)
+            k = np.asarray(f[f"{CAMERAS}/{cam}/intrinsics"][()], dtype=np.float64)
+            e = np.asarray(f[f"{CAMERAS}/{cam}/extrinsics"][()], dtype=np.float64)
+    except (OSError, KeyError, ValueError) as exc:
+        why = " ".join(str(exc).split())[:200]
+        raise DataError(f"{path}: corrupt or incomplete depth/camera keys: {why}") from None
+    if depth.ndim != 3 or k.shape != (3, 3) or e.shape != (len(depth), 4, 4):
+        raise DataError(
+            f"{path}: camera '{cam}' depth {depth.shape}, intrinsics {k.shape}, extrinsics {e.shape} "
+            "must be (T, H, W), (3, 3), (T, 4, 4)"
+        )
+    if not (np.isfinite(k).all() and np.isfinite(e).all()):
+        raise DataError(f"{path}: camera '{cam}' intrinsics or extrinsics hold NaN or infinite values")
+    return depth, k, e

@@ -23,20 +23,14 @@ picked point). With fewer than N points in the box, points repeat; with none the
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
-
-from cogrobot.core.errors import DataError
-from cogrobot.data.geometry import CAMERAS, DEPTH
 
 #: The ALOHA scene's table and the space above it (world metres: the table top is z = 0, so the
 #: table itself is cropped away and the cloud holds the arms and objects), as DP3 crops its scenes.
 DEFAULT_WORKSPACE = (-0.6, 0.2, 0.01, 0.6, 1.0, 0.8)
 STEPS_PER_BATCH = 64  # steps sampled together
-RECORD_HINT = "record the demonstrations with `cogrobot sim demos --geometry`"
 
 
 @dataclass(frozen=True)
@@ -179,38 +173,3 @@ def point_cloud(depth, intrinsics, extrinsics, spec: PointCloudSpec, rgb=None, *
         steps=np.array([step]),
         source="observation",
     )[0]
-
-
-def read_depth(path: str | os.PathLike, camera: str | None = None, who: str = "point clouds"):
-    """(depth (T, H, W) float32, intrinsics (3, 3), extrinsics (T, 4, 4)) of ``camera`` (None: the first with depth).
-
-    Reads only the depth and camera keys. An episode without them is a one-line :class:`DataError`
-    naming the file and saying how to record them (``who`` says what needs them).
-    """
-    import h5py
-
-    path = Path(path)
-    try:
-        with h5py.File(path, "r") as f:
-            cams = list(f[DEPTH]) if DEPTH in f else []
-            if not cams:
-                raise DataError(f"{path}: no depth images ({who} need depth and camera poses); {RECORD_HINT}")
-            cam = camera or cams[0]
-            if cam not in cams:
-                raise DataError(
-                    f"{path}: no depth for camera '{cam}' ({who}); cameras with depth: {', '.join(cams)}; {RECORD_HINT}"
-                )
-            depth = np.asarray(f[f"{DEPTH}/{cam}"][()], dtype=np.float32)
-            k = np.asarray(f[f"{CAMERAS}/{cam}/intrinsics"][()], dtype=np.float64)
-            e = np.asarray(f[f"{CAMERAS}/{cam}/extrinsics"][()], dtype=np.float64)
-    except (OSError, KeyError, ValueError) as exc:
-        why = " ".join(str(exc).split())[:200]
-        raise DataError(f"{path}: corrupt or incomplete depth/camera keys: {why}") from None
-    if depth.ndim != 3 or k.shape != (3, 3) or e.shape != (len(depth), 4, 4):
-        raise DataError(
-            f"{path}: camera '{cam}' depth {depth.shape}, intrinsics {k.shape}, extrinsics {e.shape} "
-            "must be (T, H, W), (3, 3), (T, 4, 4)"
-        )
-    if not (np.isfinite(k).all() and np.isfinite(e).all()):
-        raise DataError(f"{path}: camera '{cam}' intrinsics or extrinsics hold NaN or infinite values")
-    return depth, k, e

@@ -48,7 +48,8 @@ from torch.utils.data import Dataset
 from cogrobot.core import Episode, PolicyBatch
 from cogrobot.core.errors import DataError
 from cogrobot.data.clips import resize_frames as clip_resize
-from cogrobot.data.pointcloud import RECORD_HINT, PointCloudSpec, point_clouds, read_depth
+from cogrobot.data.geometry import RECORD_HINT, read_depth
+from cogrobot.data.pointcloud import PointCloudSpec, point_clouds
 from cogrobot.policy.augment import augment_goal
 from cogrobot.policy.goals import EpisodePlans, GoalCache, pick
 
