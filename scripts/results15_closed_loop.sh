@@ -4,7 +4,9 @@
 # intervals and each row's difference to DP paired by seed (the same simulator seeds for every row).
 # Usage: scripts/results15_closed_loop.sh TASK [SEEDS] [RUNS] [ROWS...]
 #   TASK: two-arm-lift | transfer-cube; ROWS (default dp flow sft oracle; also flow-planner: goal-diffusion
-#   trained on planner goals, ...-s0-planner, with goals from the flow route; flow-goal8: the flow route with
+#   trained on planner goals, ...-s0-planner, with goals from the flow route; flow-realft: its control, the
+#   real-goal run continued as long on real goals, ...-s0-realft; sft-planner: the policy trained on the SFT
+#   twin's goals, ...-s0-sftgoals, with goals from the SFT twin; flow-goal8: the flow route with
 #   predicted frame 8 of 16 as the goal, 16 steps ahead, instead of the last; flow-replan8: replanning every 8
 #   steps instead of 16). BASELINE: the table's paired
 #   baseline row label (default DP; it must be among the rows run)
@@ -29,18 +31,20 @@ for row in $rows; do
     sft) args="--policy $P/$t-goal-diffusion-s0 --planner $V/conditioner-none/seed0 --replan-every 16" ;;
     oracle) args="--policy $P/$t-goal-diffusion-s0 --planner oracle --replan-every 16" ;;
     flow-planner) args="--policy $P/$t-goal-diffusion-s0-planner --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
+    flow-realft) args="--policy $P/$t-goal-diffusion-s0-realft --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
+    sft-planner) args="--policy $P/$t-goal-diffusion-s0-sftgoals --planner $V/conditioner-none/seed0 --replan-every 16" ;;
     flow-goal8) args="--policy $P/$t-goal-diffusion-s0 --planner $V/conditioner-concat/seed0 --replan-every 16 --goal-frame 8" ;;
     flow-replan8) args="--policy $P/$t-goal-diffusion-s0 --planner $V/conditioner-concat/seed0 --replan-every 8" ;;
-    *) echo "unknown row $row (dp flow sft oracle flow-planner flow-goal8 flow-replan8)"; exit 2 ;;
+    *) echo "unknown row $row (dp flow sft oracle flow-planner flow-realft sft-planner flow-goal8 flow-replan8)"; exit 2 ;;
   esac
   [ -f $O/$row/eval.json ] && { echo "$O/$row: done"; continue; }
   /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 eval $sim $args --seeds $seeds --runs $runs \
     --out $O/$row >> runs/logs/closed-loop-$t-${seeds}x$runs-$row.log 2>&1 || exit 1
 done
 labels=(); evals=()
-for row in dp flow flow-planner flow-goal8 flow-replan8 sft oracle; do
+for row in dp flow flow-planner flow-realft flow-goal8 flow-replan8 sft sft-planner oracle; do
   [ -f $O/$row/eval.json ] || continue
-  case $row in dp) l=DP;; flow) l="CogRobot (flow route)";; flow-planner) l="CogRobot, policy trained on planner goals";; flow-goal8) l="CogRobot, goal = predicted frame 8";; flow-replan8) l="CogRobot, replan every 8";; sft) l="SFT goals";; oracle) l="oracle goals";; esac
+  case $row in dp) l=DP;; flow) l="CogRobot (flow route)";; flow-planner) l="CogRobot, policy trained on planner goals";; flow-realft) l="CogRobot, policy trained as long on real goals";; sft-planner) l="SFT goals, policy trained on SFT goals";; flow-goal8) l="CogRobot, goal = predicted frame 8";; flow-replan8) l="CogRobot, replan every 8";; sft) l="SFT goals";; oracle) l="oracle goals";; esac
   labels+=(--label "$l"); evals+=($O/$row)
 done
 .venv/bin/cogrobot eval-table "${evals[@]}" "${labels[@]}" --baseline "${BASELINE:-DP}" --out $O/table.md

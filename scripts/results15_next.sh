@@ -8,6 +8,11 @@
 # policy lane: goal-diffusion on real goals (STEPS, default 4000), then closed loop 10 seeds x RUNS (default
 #   2) with flow-route and oracle goals and the flow route with predicted frame 8 as the goal, then
 #   (waiting for the video lane) the planner-goal policy's row (FT_STEPS fine-tuning steps, default 1500).
+# Then (session 8, `scripts/results15_next.sh control &` and `scripts/results15_next.sh dp &`):
+# control lane: the planner fine-tune's control (the real-goal run continued FT_STEPS, default 1000, on real
+#   goals with a fresh optimizer: -realft), the SFT twin's video run (the video ablation table), its goal
+#   cache and a fine-tune on it (-sftgoals), then the rows flow-realft, sft and sft-planner.
+# dp lane: diffusion-policy (DP_STEPS, default 6000), its row, and the table paired against DP.
 cd "$(dirname "$0")/.."
 set -e
 t=two-arm-lift; V=runs/results15/video/$t; P=runs/results15/policy; runs=${RUNS:-2}
@@ -30,5 +35,17 @@ case $1 in
     BASELINE="CogRobot (flow route)" scripts/results15_closed_loop.sh $t 10 $runs flow oracle flow-goal8
     wait_for $P/$t-goal-diffusion-s0-planner/.done
     BASELINE="CogRobot (flow route)" scripts/results15_closed_loop.sh $t 10 $runs flow-planner ;;
-  *) echo "usage: $0 video|policy"; exit 2 ;;
+  control)
+    STEPS=${FT_STEPS:-1000} TAG=-realft INIT=$P/$t-goal-diffusion-s0/train/policy/model scripts/results15_policy.sh goal-diffusion $t 0
+    scripts/results15_video.sh $t 1
+    g=runs/results15/goals/$t-sft
+    [ -f $g/.done ] || { OMP_NUM_THREADS=1 nice -n 10 .venv/bin/cogrobot --threads 1 policy goals \
+      --planner $V/conditioner-none/seed0 --episodes data/demos/$t --out $g --every 16 \
+      >> runs/logs/goals-$t-sft.log 2>&1 && touch $g/.done; }
+    STEPS=${FT_STEPS:-1000} GOALS=$g TAG=-sftgoals INIT=$P/$t-goal-diffusion-s0/train/policy/model scripts/results15_policy.sh goal-diffusion $t 0
+    BASELINE="CogRobot (flow route)" scripts/results15_closed_loop.sh $t 10 $runs flow-realft sft sft-planner ;;
+  dp)
+    STEPS=${DP_STEPS:-6000} scripts/results15_policy.sh diffusion-policy $t 0
+    scripts/results15_closed_loop.sh $t 10 $runs dp ;;
+  *) echo "usage: $0 video|policy|control|dp"; exit 2 ;;
 esac

@@ -5,13 +5,19 @@
 #   POLICY: diffusion-policy | goal-diffusion; TASK: transfer-cube | two-arm-lift
 #   GOALS: a goal cache (cogrobot policy goals) to train goal-diffusion on planner goals; the run dir
 #   then ends in -planner. INIT: a policy run/model folder to start from (--init-from: fine-tuning, e.g. the
-#   real-goal run onto planner goals). STEPS: the step budget (default 30000: until the early stop). One torch thread, niced; rerun the same command to resume.
+#   real-goal run onto planner goals). TAG: the run dir's suffix (default -planner with GOALS, none without);
+#   INIT without GOALS needs one (e.g. TAG=-realft: the real-goal run continued on real goals, the control
+#   for the planner-goal fine-tune). STEPS: the step budget (default 30000: until the early stop).
+#   One torch thread, niced; rerun the same command to resume.
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 p=$1; t=${2:-transfer-cube}; seed=${3:-0}
 dir=runs/results15/policy/$t-$p-s$seed; extra=()
 if [ -n "$GOALS" ]; then
-  dir=$dir-planner; extra=(--set policy.goal_source=planner --set policy.goal_cache=$GOALS)
+  dir=$dir${TAG--planner}; extra=(--set policy.goal_source=planner --set policy.goal_cache=$GOALS)
+else
+  [ -n "$INIT" ] && [ -z "$TAG" ] && { echo "$0: INIT without GOALS needs TAG (a run dir suffix such as -realft), or it would resume $dir itself"; exit 2; }
+  dir=$dir${TAG-}
 fi
 resume=""; ls $dir/train/policy/checkpoints/*/ >/dev/null 2>&1 && resume=--resume
 [ -n "$INIT" ] && [ -z "$resume" ] && extra+=(--init-from $INIT)
