@@ -55,11 +55,12 @@ class StepController:
     def __init__(self, fail=None):
         self.fail, self.needs_plan = fail, True
 
-    def reset(self, seed):
-        self.seed, self.t = seed, 0
+    def reset(self, seed, instruction=None):
+        self.seed, self.t, self.instruction = seed, 0, instruction
 
     def act(self, obs, goal):
         self.t += 1
+        assert self.instruction == LineSim.instruction, "rollout must reset the controller with the task's instruction"
         if self.fail == "nan" and self.seed % 2:
             return np.full(14, np.nan, np.float32)
         if self.fail == "raise" and self.seed % 3 == 0:

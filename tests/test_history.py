@@ -266,7 +266,7 @@ class CountingSim:
 class HoldController:
     needs_plan = True
 
-    def reset(self, seed):
+    def reset(self, seed, instruction=None):
         pass
 
     def act(self, obs, goal):

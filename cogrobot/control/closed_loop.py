@@ -172,7 +172,8 @@ def rollout(
     record: bool = False,
 ) -> Rollout:
     """One episode. ``controller`` is a :class:`cogrobot.policy.control.RecedingHorizon` (or its
-    :class:`~cogrobot.policy.control.TemporalEnsemble`)."""
+    :class:`~cogrobot.policy.control.TemporalEnsemble`), or anything with their ``reset(seed, instruction)``,
+    ``needs_plan`` and ``act(obs, goal)``."""
     env_seed = cfg.first_env_seed + 1000 * seed + run
     out = Rollout(seed, run, env_seed)
     digest = hashlib.sha1()
@@ -189,10 +190,7 @@ def rollout(
         t0 = time.perf_counter()
         obs = observed(sim.reset(env_seed))
         out.seconds["simulator"] += time.perf_counter() - t0
-        if getattr(controller, "uses_instruction", False):  # a policy that reads the task's instruction
-            controller.reset(env_seed, sim.instruction)
-        else:
-            controller.reset(env_seed)
+        controller.reset(env_seed, sim.instruction)  # the instruction is read by a policy that uses it
         wants_flow = getattr(controller, "uses_goal_flow", False)  # the plan's flow frame goes with the goal
         plan, planned_at, goal, goal_flow = None, -cfg.replan_every, None, None
         for step in range(cfg.max_steps):
