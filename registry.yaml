@@ -985,21 +985,12 @@ plugins:
   class: AlohaSim
   version: 0.1.0
   config:
-    task:
-      type: Literal['transfer-cube', 'insertion']
-      default: transfer-cube
-      description: Bimanual task.
-    camera:
-      type: str
-      default: front
-      description: 'Camera for the observation image: front (added by this plugin: third-person, close),
-        or the scene''s angle, top, left_pillar, right_pillar, front_close, left_wrist, right_wrist.'
     extra_cameras:
       type: list[str]
       default: []
-      description: More cameras rendered every step into Observation.views, by name, in this order (e.g.
-        [top, left_wrist, right_wrist]; each costs one more render a step); [] = the observation camera
-        only.
+      description: More cameras rendered every step into Observation.views, by name, in this order (any
+        of the scene's cameras but the observation camera, e.g. the wrist cameras; each costs one more
+        render a step); [] = the observation camera only.
     image_size:
       type: int
       default: 64
@@ -1016,12 +1007,43 @@ plugins:
       type: bool
       default: true
       description: Render without shadows and multisampling (much faster on a CPU renderer).
+    task:
+      type: Literal['transfer-cube', 'insertion']
+      default: transfer-cube
+      description: Bimanual task.
+    camera:
+      type: str
+      default: front
+      description: 'Camera for the observation image: front (added by this plugin: third-person, close),
+        or the scene''s angle, top, left_pillar, right_pillar, front_close, left_wrist, right_wrist.'
 - kind: simulator
   name: realman
   module: cogrobot.plugins.sim_realman
   class: RealmanSim
   version: 0.1.0
   config:
+    extra_cameras:
+      type: list[str]
+      default: []
+      description: More cameras rendered every step into Observation.views, by name, in this order (any
+        of the scene's cameras but the observation camera, e.g. the wrist cameras; each costs one more
+        render a step); [] = the observation camera only.
+    image_size:
+      type: int
+      default: 64
+      description: Rendered image height and width in pixels.
+    horizon:
+      type: int
+      default: 500
+      description: Steps after which an episode is cut off.
+    render:
+      type: bool
+      default: true
+      description: 'Render the camera image every step (off: images are black).'
+    fast_render:
+      type: bool
+      default: true
+      description: Render without shadows and multisampling (much faster on a CPU renderer).
     task:
       type: Literal['lift-bag', 'pull-box']
       default: lift-bag
@@ -1032,27 +1054,6 @@ plugins:
       description: 'Camera for the observation image: front (across the table, facing the robot; the left
         arm is on the image''s right), top (straight down), behind (over the robot''s shoulders), left_wrist
         or right_wrist (on a gripper, looking out between its fingers).'
-    extra_cameras:
-      type: list[str]
-      default: []
-      description: More cameras rendered every step into Observation.views, by name, in this order (e.g.
-        [left_wrist, right_wrist]; each costs one more render a step); [] = the observation camera only.
-    image_size:
-      type: int
-      default: 64
-      description: Rendered image height and width in pixels.
-    horizon:
-      type: int
-      default: 500
-      description: Steps after which an episode is cut off.
-    render:
-      type: bool
-      default: true
-      description: 'Render the camera image every step (off: images are black).'
-    fast_render:
-      type: bool
-      default: true
-      description: Render without shadows and multisampling (much faster on a CPU renderer).
 - kind: simulator
   name: robosuite
   module: cogrobot.plugins.sim_robosuite

@@ -21,11 +21,11 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from cogrobot.core import ActionLayout, ComponentConfig, Observation, Simulator
+from cogrobot.core import ActionLayout, Observation, Simulator
 from cogrobot.hookspecs import hookimpl
 from cogrobot.sim.aloha_scene import EE_OFFSET, TASKS, model_path
-from cogrobot.sim.cameras import camera_names, check_extra_cameras, look_at
-from cogrobot.sim.mujoco_arms import MujocoArms
+from cogrobot.sim.cameras import camera_names, check_cameras, look_at
+from cogrobot.sim.mujoco_arms import MujocoArms, MujocoArmsConfig
 
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 START_ARM = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0])
@@ -64,23 +64,12 @@ class AlohaSim(MujocoArms, Simulator):
     has_geometry = True
     test_params = {"task": "transfer-cube", "image_size": 32, "horizon": 50}
 
-    class Config(ComponentConfig):
+    class Config(MujocoArmsConfig):
         task: Literal["transfer-cube", "insertion"] = Field("transfer-cube", description="Bimanual task.")
         camera: str = Field(
             "front",
             description="Camera for the observation image: front (added by this plugin: third-person, close), "
             "or the scene's angle, top, left_pillar, right_pillar, front_close, left_wrist, right_wrist.",
-        )
-        extra_cameras: list[str] = Field(
-            [],
-            description="More cameras rendered every step into Observation.views, by name, in this order (e.g. "
-            "[top, left_wrist, right_wrist]; each costs one more render a step); [] = the observation camera only.",
-        )
-        image_size: int = Field(64, ge=16, le=1024, description="Rendered image height and width in pixels.")
-        horizon: int = Field(500, ge=1, description="Steps after which an episode is cut off.")
-        render: bool = Field(True, description="Render the camera image every step (off: images are black).")
-        fast_render: bool = Field(
-            True, description="Render without shadows and multisampling (much faster on a CPU renderer)."
         )
 
     def __init__(self, config=None):
@@ -95,11 +84,7 @@ class AlohaSim(MujocoArms, Simulator):
         self.model = load_model(cfg.task, cfg.fast_render)
         self.data = mujoco.MjData(self.model)
         cams = camera_names(self.model)
-        if cfg.camera not in cams:
-            from cogrobot.core.errors import ConfigError, choices
-
-            raise ConfigError(f"simulator 'aloha': unknown camera '{cfg.camera}'; valid cameras: {choices(cams)}")
-        check_extra_cameras("aloha", cfg.camera, list(cfg.extra_cameras), cams)
+        check_cameras("aloha", cfg.camera, list(cfg.extra_cameras), cams)
         self.layout = ActionLayout(left_arm=6, right_arm=6)
         m = self.model
         self._qadr, self._fingers, self._act = {}, {}, {}

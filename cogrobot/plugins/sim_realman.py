@@ -24,11 +24,11 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from cogrobot.core import ActionLayout, ComponentConfig, Observation, Simulator
+from cogrobot.core import ActionLayout, Observation, Simulator
 from cogrobot.hookspecs import hookimpl
 from cogrobot.sim import realman_scene as scene
-from cogrobot.sim.cameras import camera_names, check_extra_cameras
-from cogrobot.sim.mujoco_arms import MujocoArms
+from cogrobot.sim.cameras import camera_names, check_cameras
+from cogrobot.sim.mujoco_arms import MujocoArms, MujocoArmsConfig
 
 TASKS = {
     "lift-bag": "grasp the bag by its two handles with both arms and lift it",
@@ -60,24 +60,13 @@ class RealmanSim(MujocoArms, Simulator):
     has_geometry = True
     test_params = {"task": "lift-bag", "image_size": 32, "horizon": 50}
 
-    class Config(ComponentConfig):
+    class Config(MujocoArmsConfig):
         task: Literal["lift-bag", "pull-box"] = Field("lift-bag", description="Bimanual task.")
         camera: str = Field(
             "front",
             description="Camera for the observation image: front (across the table, facing the robot; the left "
             "arm is on the image's right), top (straight down), behind (over the robot's shoulders), left_wrist "
             "or right_wrist (on a gripper, looking out between its fingers).",
-        )
-        extra_cameras: list[str] = Field(
-            [],
-            description="More cameras rendered every step into Observation.views, by name, in this order (e.g. "
-            "[left_wrist, right_wrist]; each costs one more render a step); [] = the observation camera only.",
-        )
-        image_size: int = Field(64, ge=16, le=1024, description="Rendered image height and width in pixels.")
-        horizon: int = Field(500, ge=1, description="Steps after which an episode is cut off.")
-        render: bool = Field(True, description="Render the camera image every step (off: images are black).")
-        fast_render: bool = Field(
-            True, description="Render without shadows and multisampling (much faster on a CPU renderer)."
         )
 
     def __init__(self, config=None):
@@ -92,11 +81,7 @@ class RealmanSim(MujocoArms, Simulator):
         self.model = m = scene.load_model(cfg.task, cfg.fast_render)
         self.data = mujoco.MjData(m)
         cams = camera_names(m)
-        if cfg.camera not in cams:
-            from cogrobot.core.errors import ConfigError, choices
-
-            raise ConfigError(f"simulator 'realman': unknown camera '{cfg.camera}'; valid cameras: {choices(cams)}")
-        check_extra_cameras("realman", cfg.camera, list(cfg.extra_cameras), cams)
+        check_cameras("realman", cfg.camera, list(cfg.extra_cameras), cams)
         self.layout = ActionLayout(left_arm=7, right_arm=7)
         self._qadr, self._fingers, self._act, self._finger_act = {}, {}, {}, {}
         for side in scene.SIDES:

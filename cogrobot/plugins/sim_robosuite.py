@@ -34,7 +34,7 @@ from pydantic import Field
 from cogrobot.core import ActionLayout, ComponentConfig, Observation, Simulator
 from cogrobot.core.errors import ConfigError, PluginError, choices
 from cogrobot.hookspecs import hookimpl
-from cogrobot.sim.cameras import camera_names, check_extra_cameras
+from cogrobot.sim.cameras import camera_names, check_cameras
 
 #: task name -> (robosuite environment, instruction)
 TASKS = {
@@ -264,7 +264,7 @@ class RobosuiteSim(Simulator):
                 self.env.modify_observable(name, "enabled", False)
         try:
             cams = camera_names(self.env.sim.model._model)
-            check_extra_cameras("robosuite", cfg.camera, list(cfg.extra_cameras), cams)
+            check_cameras("robosuite", cfg.camera, list(cfg.extra_cameras), cams)
         except ConfigError:
             self.close()
             raise

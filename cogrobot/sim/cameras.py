@@ -27,9 +27,13 @@ def camera_names(model) -> list[str]:
     return [model.camera(i).name for i in range(model.ncam)]
 
 
-def check_extra_cameras(simulator: str, camera: str, extra: list[str], valid: list[str]) -> None:
-    """A one-line :class:`ConfigError` unless every name in ``extra`` is a camera of the scene (``valid``),
-    none repeats and none is the observation ``camera`` itself."""
+def check_cameras(simulator: str, camera: str, extra: list[str], valid: list[str]) -> None:
+    """A one-line :class:`ConfigError` unless the observation ``camera`` and every name in ``extra`` are
+    cameras of the scene (``valid``), none of ``extra`` repeats and none is ``camera`` itself."""
+    if camera not in valid:
+        raise ConfigError(
+            f"simulator '{simulator}': field 'camera': unknown camera '{camera}'; valid cameras: {choices(valid)}"
+        )
     for name in extra:
         if name not in valid:
             raise ConfigError(

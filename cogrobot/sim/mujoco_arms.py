@@ -1,6 +1,7 @@
 """What the MuJoCo two-arm simulators (``aloha``, ``realman``) share: reading an arm's joints and grip point,
-its damped-least-squares IK, rendering the observation (the camera plus any ``extra_cameras``) and closing
-the renderer.
+its damped-least-squares IK, rendering the observation (the camera plus any ``extra_cameras``), closing
+the renderer, and the config fields of both (:class:`MujocoArmsConfig`: a plugin's ``Config`` adds ``task``
+and ``camera``, whose choices are its own).
 
 A simulator using it sets ``self.model``, ``self.data``, ``self._renderer`` (a ``mujoco.Renderer`` or None),
 ``self._qadr[side]`` (the arm's qpos addresses), ``self.layout``, ``self.failure``, a site
@@ -10,8 +11,26 @@ A simulator using it sets ``self.model``, ``self.data``, ``self._renderer`` (a `
 from __future__ import annotations
 
 import numpy as np
+from pydantic import Field
 
-from cogrobot.core import Observation
+from cogrobot.core import ComponentConfig, Observation
+
+
+class MujocoArmsConfig(ComponentConfig):
+    """The rendering and episode fields every MuJoCo two-arm simulator has."""
+
+    extra_cameras: list[str] = Field(
+        [],
+        description="More cameras rendered every step into Observation.views, by name, in this order (any of "
+        "the scene's cameras but the observation camera, e.g. the wrist cameras; each costs one more render a "
+        "step); [] = the observation camera only.",
+    )
+    image_size: int = Field(64, ge=16, le=1024, description="Rendered image height and width in pixels.")
+    horizon: int = Field(500, ge=1, description="Steps after which an episode is cut off.")
+    render: bool = Field(True, description="Render the camera image every step (off: images are black).")
+    fast_render: bool = Field(
+        True, description="Render without shadows and multisampling (much faster on a CPU renderer)."
+    )
 
 
 class MujocoArms:
