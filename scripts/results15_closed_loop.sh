@@ -10,7 +10,7 @@
 #   predicted frame 8 of 16 as the goal, 16 steps ahead, instead of the last; flow-replan8: replanning every 8
 #   steps instead of 16). BASELINE: the table's paired
 #   baseline row label (default DP; it must be among the rows run)
-# Policies: runs/results15/policy/TASK-{diffusion-policy,goal-diffusion}-s0; planners: the video
+# Policies: runs/results15/policy/TASK-{diffusion-policy,goal-diffusion}-sSEED (SEED default 0); planners: the video
 # ablation's runs/results15/video/TASK/conditioner-{concat,none}/seed0. One torch thread, niced;
 # a row whose eval.json exists is skipped (delete it to rerun).
 cd "$(dirname "$0")/.."
@@ -23,18 +23,19 @@ case $t in
   *) echo "unknown task $t (two-arm-lift | transfer-cube)"; exit 2 ;;
 esac
 P=runs/results15/policy; V=runs/results15/video/$t; O=runs/results15/closed-loop/$t-${seeds}x$runs
+s=s${SEED:-0}; [ "$s" = s0 ] || O=$O-$s  # SEED: the policies' training seed (default 0; rows of another go to ...-sSEED)
 mkdir -p $O runs/logs
 for row in $rows; do
   case $row in
-    dp) args="--policy $P/$t-diffusion-policy-s0" ;;
-    flow) args="--policy $P/$t-goal-diffusion-s0 --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
-    sft) args="--policy $P/$t-goal-diffusion-s0 --planner $V/conditioner-none/seed0 --replan-every 16" ;;
-    oracle) args="--policy $P/$t-goal-diffusion-s0 --planner oracle --replan-every 16" ;;
-    flow-planner) args="--policy $P/$t-goal-diffusion-s0-planner --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
-    flow-realft) args="--policy $P/$t-goal-diffusion-s0-realft --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
-    sft-planner) args="--policy $P/$t-goal-diffusion-s0-sftgoals --planner $V/conditioner-none/seed0 --replan-every 16" ;;
-    flow-goal8) args="--policy $P/$t-goal-diffusion-s0 --planner $V/conditioner-concat/seed0 --replan-every 16 --goal-frame 8" ;;
-    flow-replan8) args="--policy $P/$t-goal-diffusion-s0 --planner $V/conditioner-concat/seed0 --replan-every 8" ;;
+    dp) args="--policy $P/$t-diffusion-policy-$s" ;;
+    flow) args="--policy $P/$t-goal-diffusion-$s --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
+    sft) args="--policy $P/$t-goal-diffusion-$s --planner $V/conditioner-none/seed0 --replan-every 16" ;;
+    oracle) args="--policy $P/$t-goal-diffusion-$s --planner oracle --replan-every 16" ;;
+    flow-planner) args="--policy $P/$t-goal-diffusion-$s-planner --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
+    flow-realft) args="--policy $P/$t-goal-diffusion-$s-realft --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
+    sft-planner) args="--policy $P/$t-goal-diffusion-$s-sftgoals --planner $V/conditioner-none/seed0 --replan-every 16" ;;
+    flow-goal8) args="--policy $P/$t-goal-diffusion-$s --planner $V/conditioner-concat/seed0 --replan-every 16 --goal-frame 8" ;;
+    flow-replan8) args="--policy $P/$t-goal-diffusion-$s --planner $V/conditioner-concat/seed0 --replan-every 8" ;;
     *) echo "unknown row $row (dp flow sft oracle flow-planner flow-realft sft-planner flow-goal8 flow-replan8)"; exit 2 ;;
   esac
   [ -f $O/$row/eval.json ] && { echo "$O/$row: done"; continue; }

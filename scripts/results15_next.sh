@@ -13,6 +13,8 @@
 #   goals with a fresh optimizer: -realft), the SFT twin's video run (the video ablation table), its goal
 #   cache and a fine-tune on it (-sftgoals), then the rows flow-realft, sft and sft-planner.
 # dp lane: diffusion-policy (DP_STEPS, default 6000), its row, and the table paired against DP.
+# seed SEED lane (a second training seed for the headline rows): goal-diffusion on real goals, its
+#   fine-tune on the (seed 0) planner's goal cache, DP, then the rows dp and flow-planner of that seed.
 cd "$(dirname "$0")/.."
 set -e
 t=two-arm-lift; V=runs/results15/video/$t; P=runs/results15/policy; runs=${RUNS:-2}
@@ -47,5 +49,13 @@ case $1 in
   dp)
     STEPS=${DP_STEPS:-6000} scripts/results15_policy.sh diffusion-policy $t 0
     scripts/results15_closed_loop.sh $t 10 $runs dp ;;
-  *) echo "usage: $0 video|policy|control|dp"; exit 2 ;;
+  seed)
+    sd=${2:?usage: $0 seed SEED}
+    STEPS=${STEPS:-4000} scripts/results15_policy.sh goal-diffusion $t $sd
+    STEPS=${FT_STEPS:-1000} GOALS=runs/results15/goals/$t INIT=$P/$t-goal-diffusion-s$sd/train/policy/model \
+      scripts/results15_policy.sh goal-diffusion $t $sd
+    SEED=$sd BASELINE="CogRobot, policy trained on planner goals" scripts/results15_closed_loop.sh $t 10 $runs flow-planner
+    STEPS=${DP_STEPS:-6000} scripts/results15_policy.sh diffusion-policy $t $sd
+    SEED=$sd scripts/results15_closed_loop.sh $t 10 $runs dp flow-planner ;;
+  *) echo "usage: $0 video|policy|control|dp|seed SEED"; exit 2 ;;
 esac
