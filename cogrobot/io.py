@@ -2,14 +2,17 @@
 
 A crash or kill mid-write leaves the old file (or nothing), never half a file. A full disk or quota
 (ENOSPC, EDQUOT) inside :func:`atomic_path` or :func:`disk_space` becomes a one-line
-:class:`~cogrobot.core.errors.DiskFullError` naming the path being written.
+:class:`~cogrobot.core.errors.DiskFullError` naming the path being written. A finished folder replaces an
+older one with :func:`publish_dir` (an atomic exchange where the OS has one: a reader never finds neither).
 """
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -111,3 +114,42 @@ def read_json(path: str | os.PathLike, missing: str | None = None) -> Any:
         raise DataError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
     except UnicodeDecodeError:
         raise DataError(f"{path}: not valid JSON (not UTF-8 text)") from None
+
+
+_AT_FDCWD, _RENAME_EXCHANGE = -100, 2
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two existing paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError):
+        return False  # not glibc/Linux
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False  # a file system or kernel without the exchange
+    raise OSError(err, os.strerror(err), str(a), None, str(b))
+
+
+def publish_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> Path:
+    """Make the finished folder ``tmp`` become ``final`` (same file system), replacing an older ``final``.
+
+    With an existing ``final`` the two are exchanged atomically where the OS can (a reader opening ``final``
+    finds the old folder or the new one, never neither), then the old one is removed; elsewhere the old is
+    moved aside first, leaving a moment without ``final``.
+    """
+    tmp, final = Path(tmp), Path(final)
+    if not final.exists():
+        os.replace(tmp, final)
+        return final
+    if _exchange(tmp, final):
+        shutil.rmtree(tmp, ignore_errors=True)  # tmp now holds the old folder
+        return final
+    old = final.with_name(f".{final.name}.old-{os.getpid()}")
+    shutil.rmtree(old, ignore_errors=True)
+    os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+    return final

@@ -2,11 +2,12 @@
 
 import os
 import stat
+import sys
 
 import pytest
 
 from cogrobot.core.errors import DataError
-from cogrobot.io import FILE_MODE, atomic_path, read_json, write_json, write_text
+from cogrobot.io import FILE_MODE, atomic_path, publish_dir, read_json, write_json, write_text
 
 
 def test_failed_write_keeps_the_old_file_and_leaves_no_temp(tmp_path):
@@ -50,3 +51,40 @@ def test_full_disk_in_atomic_path_names_the_target_and_leaves_no_temp(tmp_path):
     assert target.read_text() == "old" and sorted(os.listdir(tmp_path)) == ["a.bin"]
     with pytest.raises(PermissionError), atomic_path(target):  # other errors pass through as they are
         raise PermissionError(errno.EACCES, "denied")
+
+
+def _folder(path, text):
+    path.mkdir()
+    (path / "weights.txt").write_text(text)
+    return path
+
+
+def test_publish_dir_creates_then_replaces_and_leaves_nothing_beside(tmp_path):
+    final = tmp_path / "model"
+    publish_dir(_folder(tmp_path / ".new1", "one"), final)
+    assert (final / "weights.txt").read_text() == "one"
+    publish_dir(_folder(tmp_path / ".new2", "two"), final)
+    assert (final / "weights.txt").read_text() == "two"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"], "the old folder and the temp are removed"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="renameat2 is Linux's")
+def test_publish_dir_exchanges_in_one_step_on_linux(tmp_path, monkeypatch):
+    """The old folder is never moved aside first: the only rename is the exchange."""
+    import cogrobot.io as io
+
+    final = _folder(tmp_path / "model", "old")
+    renames = []
+    monkeypatch.setattr(io.os, "replace", lambda a, b: renames.append((a, b)))
+    publish_dir(_folder(tmp_path / ".new", "new"), final)
+    assert renames == [] and (final / "weights.txt").read_text() == "new"
+
+
+def test_publish_dir_without_an_exchange_still_replaces(tmp_path, monkeypatch):
+    import cogrobot.io as io
+
+    monkeypatch.setattr(io, "_exchange", lambda a, b: False)  # an OS or file system without renameat2
+    final = _folder(tmp_path / "model", "old")
+    publish_dir(_folder(tmp_path / ".new", "new"), final)
+    assert (final / "weights.txt").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]

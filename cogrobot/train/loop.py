@@ -36,7 +36,7 @@ from torch import nn
 
 from cogrobot.config.train import TrainConfig
 from cogrobot.core.errors import ConfigError, DataError
-from cogrobot.io import write_json
+from cogrobot.io import publish_dir, write_json
 from cogrobot.rundir import TrainDir
 from cogrobot.train import state as ckpt
 
@@ -233,18 +233,13 @@ class Trainer:
                 path.write_text("".join(ln + "\n" for ln in keep))
 
     def _export(self, model: nn.Module, ema: EMA | None) -> Path:
-        """Write the final weights (EMA when on) as the training's model, atomically (temp folder + rename)."""
+        """Write the final weights (EMA when on) as the training's model, atomically (temp folder + exchange)."""
         final = self.dir.model
         tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         ckpt.save_model_weights(model, tmp, state=ema.state_dict(model) if ema else None)
-        old = final.with_name(f".{final.name}.old-{os.getpid()}")
-        if final.exists():
-            os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old, ignore_errors=True)
-        return final
+        return publish_dir(tmp, final)  # an eval loading the model meanwhile finds the old one or the new
 
     # ------------------------------------------------------------------ main loop
     def fit(self) -> dict[str, Any]:
