@@ -172,3 +172,23 @@ def test_an_exact_flow_run_records_geometry_with_its_demonstrations():
     dis = Assembler(load_config(None, {"flow": "dis"}), get_registry())
     assert _needs_geometry(exact) and not _needs_geometry(dis)
     assert _episodes_fingerprint(exact) != _episodes_fingerprint(dis)  # the demos are made again, with geometry
+
+
+def test_progress_estimates_at_the_latest_trainings_rate():
+    """A cheap autoencoder step must not dilute the generators' estimate: after text-to-flow (1 s/step),
+    the video's 100 steps are estimated at 1 s/step, not at the pooled (0.01 * 100 + 1 * 100) / 200."""
+    from cogrobot.experiment.pipeline import Progress, Stage
+
+    def stage(name, steps):
+        return Stage(name, run=lambda ctx, out: {}, reads=(), steps=(lambda a: steps) if steps else None)
+
+    stages = [stage("autoencoder", 100), stage("text-to-flow", 100), stage("video", 100), stage("evaluate", 0)]
+    progress = Progress(stages, assembler=None, log=lambda line: None)
+    assert "(200 steps)" in progress.done("autoencoder", 1.0, {}) and "0.01 s/step" in progress.done(
+        "autoencoder", 1.0, {}
+    )
+    after = progress.done("text-to-flow", 100.0, {"steps_this_run": 100})
+    assert "about 2 min of training left at the measured 1 s/step (100 steps)" in after, after
+    resumed = progress.done("text-to-flow", 50.0, {"steps_this_run": 25})  # a resume ran fewer steps
+    assert "at the measured 2 s/step" in resumed, resumed
+    assert "of training left" not in progress.done("video", 100.0, {})

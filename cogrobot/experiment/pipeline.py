@@ -152,28 +152,30 @@ class Progress:
     """Which stage of how many a run is on, its elapsed time, and the training time left at the measured rate.
 
     The estimate counts the training steps of the stages still to come (:attr:`Stage.steps`) at the
-    seconds per step measured on this run's trainings so far; it says nothing until one has been timed,
-    and leaves out the stages that train nothing (evaluation takes minutes of its own on a big run).
+    seconds per step of the latest training timed on this run (the autoencoder's steps are far cheaper
+    than a generator's: pooling them would underestimate the generators); it says nothing until one has
+    been timed, and leaves out the stages that train nothing (evaluation takes minutes of its own on a
+    big run).
     """
 
     def __init__(self, stages: list[Stage], assembler: Assembler, log: Callable[[str], None]):
         self.names = [s.name for s in stages]
         self.steps = {s.name: s.steps(assembler) if s.steps else 0 for s in stages}
         self.log, self.t0 = log, time.perf_counter()
-        self.trained_seconds, self.trained_steps = 0.0, 0
+        self.rate: float | None = None  # seconds per step of the latest timed training
 
     def start(self, name: str) -> None:
         self.log(f"stage {self.names.index(name) + 1}/{len(self.names)}: {name}")
 
     def done(self, name: str, seconds: float, result: dict) -> str:
         """What to add to the stage's 'done' line: the run's elapsed time and the estimate."""
-        if self.steps[name]:
-            self.trained_seconds += seconds
-            self.trained_steps += int(result.get("steps_this_run", self.steps[name]))  # fewer after a resume
+        steps = int(result.get("steps_this_run", self.steps[name])) if self.steps[name] else 0  # fewer after a resume
+        if steps:
+            self.rate = seconds / steps
         text = f"{duration(time.perf_counter() - self.t0)} since the run began"
         left = sum(self.steps[n] for n in self.names[self.names.index(name) + 1 :])
-        if left and self.trained_steps:
-            rate = self.trained_seconds / self.trained_steps
+        if left and self.rate is not None:
+            rate = self.rate
             text += f"; about {duration(rate * left)} of training left at the measured {rate:.2g} s/step ({left} steps)"
         return text
 
