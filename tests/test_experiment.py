@@ -120,9 +120,10 @@ def test_ablation_table_over_conditioners(tmp_path, tiny):
     assert [e["variant"] for e in table] == ["conditioner=none", "conditioner=concat"]
     assert table[0]["epe"] is None and table[1]["epe"]["n"] == 1, "SFT has no generated flow to score"
     assert "| synthetic | conditioner=concat |" in (out / "ablation.md").read_text()
-    (against,) = json.loads((out / "ablation.json").read_text())["against_sft"]  # issue 16 item 14: SFT when present
+    against, ssim = json.loads((out / "ablation.json").read_text())["against_sft"]  # issue 16 item 14: SFT when present
     assert against.startswith("synthetic | conditioner=concat | seed 0: Flow-guided video ") and "SFT video" in against
-    assert f"- {against}" in (out / "ablation.md").read_text()
+    assert " dB" in against and " SSIM" in ssim and "SFT video" in ssim, (against, ssim)  # PSNR, then SSIM
+    assert f"- {against}" in (out / "ablation.md").read_text() and f"- {ssim}" in (out / "ablation.md").read_text()
 
 
 def test_ablation_checks_every_variant_before_training(tmp_path, tiny):

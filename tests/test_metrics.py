@@ -217,6 +217,9 @@ def test_one_plain_sentence_per_baseline():
     by_clip = [c["psnr"] - c["psnr_autoencoder"] for c in r["clips"]]
     assert paired(r, "psnr", "psnr_autoencoder") == summarize(by_clip)
     assert "\n- Flow-guided video" in markdown_table(r)
-    sft = {**r, "clips": [{**c, "psnr": c["psnr"] - 1.0} for c in reversed(r["clips"])]}  # 1 dB below, other order
-    (against,) = baseline_sentences(r, sft)[4:]
+    # 1 dB and 0.05 SSIM below on every clip, listed in another order; SFT's LPIPS (none here) is left out
+    sft = {**r, "clips": [{**c, "psnr": c["psnr"] - 1.0, "ssim": c["ssim"] - 0.05} for c in reversed(r["clips"])]}
+    against, ssim = baseline_sentences(r, sft)[4:]
     assert against.startswith("Flow-guided video beats SFT video (the same generator without flow) by 1.00 dB")
+    assert ssim.startswith("Flow-guided video beats SFT video (the same generator without flow) by 0.050 SSIM")
+    assert "(paired 95% interval 0.050 to 0.050)" in ssim, ssim

@@ -307,20 +307,25 @@ BASELINES = (
 )
 
 
-def verdict(subject: str, baseline: str, diff: dict[str, Any], unit: str, better: str) -> str:
+def verdict(subject: str, baseline: str, diff: dict[str, Any], unit: str, better: str, label: str = "") -> str:
     """One plain sentence: does ``subject`` beat ``baseline``, from the paired difference ``diff``?
 
     It beats the baseline when the paired 95% interval of the difference lies on the metric's better
-    side of zero, does not when it lies on the worse side, and ties when it holds zero.
+    side of zero, does not when it lies on the worse side, and ties when it holds zero. A unitless
+    metric (SSIM, LPIPS) is named by its ``label`` and given to three decimals.
     """
     sign = 1 if better == "higher" else -1
     gain, lo, hi = sign * diff["mean"], diff.get("ci_low"), diff.get("ci_high")
     error = unit == "px"  # an end-point error: less is better
+    digits, unit = (2, unit) if unit else (3, label)
+
+    def num(x: float) -> str:
+        return f"{x:.{digits}f}"
 
     def amount(x: float, good: bool) -> str:
         if error:
-            return f"{x:.2f} px {'less' if good else 'more'} end-point error"
-        return f"{x:.2f} {unit} {'better' if good else 'worse'}"
+            return f"{num(x)} px {'less' if good else 'more'} end-point error"
+        return f"{num(x)} {unit} {'better' if good else 'worse'}"
 
     if lo is None:
         return (
@@ -329,20 +334,27 @@ def verdict(subject: str, baseline: str, diff: dict[str, Any], unit: str, better
         )
     lo, hi = sorted((sign * lo, sign * hi))  # the interval of the gain
     if lo > 0:
-        by = f"{gain:.2f} px of end-point error" if error else f"{gain:.2f} {unit}"
-        return f"{subject} beats {baseline} by {by} (paired 95% interval {lo:.2f} to {hi:.2f})."
+        by = f"{num(gain)} px of end-point error" if error else f"{num(gain)} {unit}"
+        return f"{subject} beats {baseline} by {by} (paired 95% interval {num(lo)} to {num(hi)})."
     if hi < 0:
         return (
-            f"{subject} does not beat {baseline}: {amount(-gain, False)} (paired 95% interval {-hi:.2f} to {-lo:.2f})."
+            f"{subject} does not beat {baseline}: {amount(-gain, False)} "
+            f"(paired 95% interval {num(-hi)} to {num(-lo)})."
         )
     a, b = (lo, hi) if gain >= 0 else (-hi, -lo)
-    interval = f"the paired 95% interval ({a:.2f} to {b:.2f}) includes zero"
+    interval = f"the paired 95% interval ({num(a)} to {num(b)}) includes zero"
     return f"{subject} ties with {baseline}: {amount(abs(gain), gain >= 0)}, but {interval}."
+
+
+#: The metrics a flow-guided run is compared with its SFT twin on (each where both runs scored it).
+SFT_METRICS = ("psnr", "ssim", "lpips")
+SFT_TWIN = "SFT video (the same generator without flow)"
 
 
 def baseline_sentences(result: dict[str, Any], sft: dict[str, Any] | None = None) -> list[str]:
     """One sentence per baseline with numbers in ``result`` (still frame, zero flow, autoencoder ceiling,
-    ground-truth flow), and against ``sft`` (an SFT run's result on the same clips) when given."""
+    ground-truth flow), and against ``sft`` (an SFT run's result on the same clips) when given: one per
+    metric of :data:`SFT_METRICS` both scored, after the others."""
 
     def available(res: dict[str, Any], name: str) -> bool:  # an older metrics.json may lack a metric
         return bool(res["metrics"].get(name, {}).get("available"))
@@ -352,14 +364,15 @@ def baseline_sentences(result: dict[str, Any], sft: dict[str, Any] | None = None
     out = []
     comparisons = [(metric, base, what, None) for metric, base, what in BASELINES]
     if sft is not None:
-        comparisons.append(("psnr", "psnr", "SFT video (the same generator without flow)", sft))
+        comparisons += [(metric, metric, SFT_TWIN, sft) for metric in SFT_METRICS]
     for metric, base, what, other in comparisons:
         if not available(result, metric) or not available(other or result, base):
             continue
         diff = paired(result, metric, base, other)
         if diff is not None:
             subject = "Text-to-flow's flow" if metric == "epe" else video
-            out.append(verdict(subject, what, diff, m[metric]["unit"], m[metric]["better"]))
+            info = m[metric]
+            out.append(verdict(subject, what, diff, info["unit"], info["better"], info.get("label", metric)))
     return out
 
 

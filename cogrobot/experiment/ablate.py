@@ -134,9 +134,10 @@ def run_ablation(
 
 
 def against_sft(jobs: list[tuple]) -> list[str]:
-    """One sentence per flow-guided run that has an SFT twin (the same dataset, seed and other values with
-    ``conditioner=none``): does it beat it, paired over the clips both scored (see ``baseline_sentences``)."""
-    from cogrobot.eval.evaluate import baseline_sentences
+    """Sentences per flow-guided run that has an SFT twin (the same dataset, seed and other values with
+    ``conditioner=none``): does it beat it on PSNR, SSIM (and LPIPS where scored), paired over the clips
+    both scored (see ``baseline_sentences``)."""
+    from cogrobot.eval.evaluate import SFT_TWIN, baseline_sentences
     from cogrobot.rundir import RunDir
 
     runs = {(d, label(v), s): run_dir for d, v, s, _, run_dir in jobs}
@@ -149,9 +150,9 @@ def against_sft(jobs: list[tuple]) -> list[str]:
         if len(files) < 2 or not all(f.is_file() for f in files):
             continue
         result, sft = (json.loads(f.read_text()) for f in files)
-        sentence = baseline_sentences(result, sft)[-1:]
-        if sentence and "SFT" in sentence[0]:
-            out.append(f"{dataset} | {label(variant)} | seed {s}: {sentence[0]}")
+        for sentence in baseline_sentences(result, sft):
+            if SFT_TWIN in sentence:  # one per metric both scored (PSNR, SSIM, LPIPS)
+                out.append(f"{dataset} | {label(variant)} | seed {s}: {sentence}")
     return out
 
 
