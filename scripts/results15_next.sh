@@ -1,7 +1,9 @@
 #!/bin/bash
 # Issue 15: what is still to run on two-arm-lift, in two lanes of one torch thread each (start both; each
 # resumes what is done): `scripts/results15_next.sh video &` and `scripts/results15_next.sh policy &`.
-# Needs data/demos/two-arm-lift (100 demos with geometry; docs/results.md says how they were recorded).
+# Needs data/demos/TASK (100 demos with geometry; docs/results.md says how they were recorded). TASK: the
+# task (default two-arm-lift; TASK=transfer-cube runs the same lanes on the ALOHA demos, e.g.
+# `cogrobot sim demos --sim aloha --task transfer-cube --episodes 100 --geometry --out data/demos/transfer-cube`).
 # video lane: the flow route's planner (concat), its goal cache on the training demos (every 16 steps, the
 #   eval's replanning), then goal-diffusion fine-tuned from the real-goal run onto those planner goals
 #   (waits for the policy lane's run), then the SFT twin.
@@ -17,7 +19,7 @@
 #   fine-tune on the (seed 0) planner's goal cache, DP, then the rows dp and flow-planner of that seed.
 cd "$(dirname "$0")/.."
 set -e
-t=two-arm-lift; V=runs/results15/video/$t; P=runs/results15/policy; runs=${RUNS:-2}
+t=${TASK:-two-arm-lift}; V=runs/results15/video/$t; P=runs/results15/policy; runs=${RUNS:-2}
 wait_for() { until [ -e "$1" ]; do sleep 60; done; }
 case $1 in
   video)
