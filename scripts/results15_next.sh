@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue 15: what is still to run on two-arm-lift, in two lanes of one torch thread each (start both; each
+# Issue 15: what is still to run on a task (TASK below), in lanes of one torch thread each (start both; each
 # resumes what is done): `scripts/results15_next.sh video &` and `scripts/results15_next.sh policy &`.
 # Needs data/demos/TASK (100 demos with geometry; docs/results.md says how they were recorded). TASK: the
 # task (default two-arm-lift; TASK=transfer-cube runs the same lanes on the ALOHA demos, e.g.
