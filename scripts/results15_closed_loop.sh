@@ -40,7 +40,7 @@ for row in $rows; do
   esac
   [ -f $O/$row/eval.json ] && { echo "$O/$row: done"; continue; }
   /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 eval $sim $args --seeds $seeds --runs $runs \
-    --out $O/$row >> runs/logs/closed-loop-$t-${seeds}x$runs-$row.log 2>&1 || exit 1
+    --out $O/$row >> runs/logs/closed-loop-$(basename $O)-$row.log 2>&1 || exit 1
 done
 labels=(); evals=()
 for row in dp flow flow-planner flow-realft flow-goal8 flow-replan8 sft sft-planner oracle; do
