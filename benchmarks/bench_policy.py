@@ -19,12 +19,29 @@ To 2, chunk 16, 10 DDIM steps):
             speed-up; ``data`` the step (for-loop AdamW) fed by PolicyDataset + collate
 - numerics: max |new - base| of one chunk predicted from the same weights, inputs and noise
 
-Policies the baseline commit does not have (``NEW_POLICIES``: ``act``, ``rdt-small`` with three camera views
-as RDT sees them, ``NEW_PARAMS``) are measured in this tree only, each
-beside ``diffusion-policy`` in the same worker process (``REFERENCE``), and reported as ratios to it:
+Policies the baseline commit does not have (``NEW_POLICIES``, row -> policy: ``act``, ``rdt-small`` with three
+camera views as RDT sees them, ``NEW_PARAMS``; ``dp3`` and ``dp3-color``, DP3 with its ``color`` switch off
+and on, ``ROW_PARAMS``) are measured in this tree only, each beside ``diffusion-policy`` in the same worker
+process (``REFERENCE``), and reported as ratios to it:
 ``chunk`` (one ``predict``, batch 1), ``control`` (steps/s of its default controller,
 ``cogrobot.policy.control.controller_for``: act's temporal ensembling predicts every step, diffusion-policy
-every n_action_steps) and ``train`` (samples/s of loss + backward + ``AdamW(fused=True)``, the Trainer's step).
+and dp3 every n_action_steps), ``train`` (samples/s of loss + backward + ``AdamW(fused=True)``, the Trainer's
+step) and ``observation prep`` (per control step, what the controller does to one observation before the
+policy sees it: the image policies resize the 96x96 frame, and each extra view, with ``resize_frames``;
+dp3 makes the step's point cloud with ``cogrobot.data.pointcloud.point_cloud``, the call its controller
+makes). Under each table: the observation prep as a share of that policy's control step (1 / control
+steps/s) and against its chunk time per control step (chunk x the chunks its controller predicted per step;
+``cpu``: the same ratio of process CPU times, the steadier one on a shared machine).
+
+dp3's inputs are made by the project's own code: a camera at the simulators' default image size
+(``MujocoArmsConfig.image_size``, 64; --quick 16) looking at ``synthetic_geometry``'s scene (a plane 1.5 m
+away, a square 1.2 m away moving across it), a workspace box (``EVERY_PIXEL``) holding every pixel, so
+farthest-point sampling picks the default 512 points (--quick: the test config's 32) out of every pixel
+(64 x 64 = 4096; --quick 256): the costliest case, as a real scene's crop (ALOHA's table) leaves fewer.
+Its chunk and training batches are those steps' clouds from ``point_clouds`` (as the policy dataset makes
+them), its control loop gets ``Observation.camera`` every step and random frames of the camera's size (the
+colours of dp3-color), so ``control`` includes the cloud of every step, and ``observation prep`` is that
+cloud alone.
 
     nice .venv/bin/python benchmarks/bench_policy.py                 # the reported figures (5 rounds, 1 thread)
     nice .venv/bin/python benchmarks/bench_policy.py --threads 2     # torch's default on a 2-core machine
@@ -51,10 +68,14 @@ ROOT = Path(__file__).resolve().parent.parent
 #: The last commit before the policy speed work (issue 14, item 3): its policy code is "today's".
 BASELINE = "74aef6604e19f3890c326c68ee252700eb2c9f9b"
 POLICIES = ("goal-diffusion", "diffusion-policy")
-#: Measured in this tree only (the baseline has none of them), beside REFERENCE in the same worker.
-NEW_POLICIES = ("act", "rdt-small")
+#: Measured in this tree only (the baseline has none of them), beside REFERENCE in the same worker: row -> policy.
+NEW_POLICIES = {"act": "act", "rdt-small": "rdt-small", "dp3": "dp3", "dp3-color": "dp3"}
 #: Their configs beside the defaults: rdt-small sees the main camera and two more (RDT's three views).
 NEW_PARAMS = {"rdt-small": {"extra_views": ["top", "left_wrist"]}}
+#: A box (world metres) holding every pixel of synthetic_geometry's scene at any image size: all of them are points.
+EVERY_PIXEL = [-4.0, -4.0, 1.0, 4.0, 4.0, 2.0]
+#: Config of a row in every run (--quick too, over the policy's test_params): dp3 without and with colour.
+ROW_PARAMS = {"dp3": {"workspace": EVERY_PIXEL}, "dp3-color": {"workspace": EVERY_PIXEL, "color": True}}
 REFERENCE = "diffusion-policy"
 #: The instruction a policy that reads one (rdt-small) is given.
 INSTRUCTION = "pick up the red cube with the right arm and hand it over to the left arm"
@@ -181,16 +202,39 @@ def bench_one(name: str, params: dict, args, device) -> dict:
     }
 
 
+def camera_stream(policy, steps: int, quick: bool):
+    """``steps`` random (S, S, 3) frames, their ``CameraGeometry`` (``synthetic_geometry``'s scene, S the
+    simulators' default image size) and the (steps, N, C) clouds ``point_clouds`` makes of them for ``policy``."""
+    import numpy as np
+
+    from cogrobot.core.types import CameraGeometry
+    from cogrobot.data.pointcloud import point_clouds
+    from cogrobot.data.synthetic import synthetic_geometry
+    from cogrobot.sim.mujoco_arms import MujocoArmsConfig
+
+    size = 16 if quick else MujocoArmsConfig.model_fields["image_size"].default
+    geo = synthetic_geometry(steps, size=size)
+    (cam,) = geo.depth  # the one camera
+    depth, k, ext = geo.depth[cam], geo.intrinsics[cam], geo.extrinsics[cam]
+    frames = (np.random.default_rng(0).random((steps, size, size, 3)) * 255).astype(np.uint8)
+    cameras = [CameraGeometry(depth[t], geo.body[cam][t], k, ext[t]) for t in range(steps)]
+    spec = policy.point_cloud
+    return frames, cameras, point_clouds(depth, k, ext, spec, frames if spec.color else None)
+
+
 def bench_any(name: str, params: dict, args, device) -> dict:
-    """Chunk latency, default-controller steps/s and Trainer-step samples/s of any image policy (no goal); a
-    multi-view policy gets random frames of its ``extra_views`` too, one that reads it the instruction."""
+    """Chunk latency, default-controller steps/s, Trainer-step samples/s and per-step observation prep of any
+    policy without a goal: a multi-view policy gets random frames of its ``extra_views`` too, one that reads it
+    the instruction, a point-cloud policy the clouds and cameras of :func:`camera_stream`."""
     import numpy as np
     import torch
 
     from cogrobot.assembler import build_policy
     from cogrobot.config import ComponentSpec
     from cogrobot.core import Observation, PolicyBatch
+    from cogrobot.data.pointcloud import point_cloud
     from cogrobot.policy.control import controller_for
+    from cogrobot.policy.data import resize_frames
     from cogrobot.registry import get_registry
     from cogrobot.train.loop import param_groups
 
@@ -198,9 +242,18 @@ def bench_any(name: str, params: dict, args, device) -> dict:
     torch.manual_seed(0)
     policy = build_policy(get_registry(), ComponentSpec(type=name, params=params), 14, 14).to(device).eval()
     to, ta, s, nv = policy.obs_steps, policy.action_steps, policy.image_size, len(policy.extra_views)
+    n, b = args.control_steps, args.batch
     g = torch.Generator().manual_seed(0)
-    images, state = torch.rand(1, to, 3, s, s, generator=g).to(device), torch.rand(1, to, 14, generator=g).to(device)
-    extra = {"views": torch.rand(1, to, nv, 3, s, s, generator=g).to(device)} if nv else {}
+    state = torch.rand(1, to, 14, generator=g).to(device)
+    if policy.uses_point_cloud:
+        frames, cameras, clouds = camera_stream(policy, n, args.quick)
+        windows = torch.from_numpy(np.stack([clouds[(i + np.arange(to)) % n] for i in range(max(b, 1))]))
+        images, extra = None, {"points": windows[:1].to(device)}  # (1, To, N, C): the first To steps
+    else:
+        frames = (np.random.default_rng(0).random((n, 96, 96, 3)) * 255).astype(np.uint8)
+        cameras = [None] * n
+        images = torch.rand(1, to, 3, s, s, generator=g).to(device)
+        extra = {"views": torch.rand(1, to, nv, 3, s, s, generator=g).to(device)} if nv else {}
     text = [INSTRUCTION] if policy.uses_instruction else None
     if text:
         extra["instruction"] = text
@@ -209,45 +262,65 @@ def bench_any(name: str, params: dict, args, device) -> dict:
     chunk = timed(lambda: policy.predict(images, state, **extra), args.repeats, sync, warmup=0)
 
     ctrl = controller_for(policy, device=device)
-    frames = (np.random.default_rng(0).random((args.control_steps, 96, 96, 3)) * 255).astype(np.uint8)
 
-    def observation(frame):  # the frame stands in for every extra view too
-        return Observation(frame, np.zeros(14, np.float32), views=dict.fromkeys(policy.extra_views, frame))
+    def observation(i):  # the frame stands in for every extra view too
+        views = dict.fromkeys(policy.extra_views, frames[i])
+        return Observation(frames[i], np.zeros(14, np.float32), camera=cameras[i], views=views)
 
     ctrl.reset(0, INSTRUCTION)  # a policy that does not read the instruction ignores it
-    ctrl.act(observation(frames[0]))  # warm-up
+    ctrl.act(observation(0))  # warm-up
     ctrl.reset(0, INSTRUCTION)
     t0 = time.perf_counter()
-    for f in frames:
-        ctrl.act(observation(f))
+    for i in range(n):
+        ctrl.act(observation(i))
     sync()
-    control_rate = len(frames) / (time.perf_counter() - t0)
+    control_rate = n / (time.perf_counter() - t0)
+    chunks_per_step = ctrl.predictions / n
+
+    # what the controller does to one observation before the policy sees it (round-robin over the stream)
+    step = [0]
+
+    def prepare():
+        i = step[0] % n
+        step[0] += 1
+        if policy.uses_point_cloud:
+            cam, spec = cameras[i], policy.point_cloud
+            depth = np.asarray(cam.depth, np.float16)  # as the controller rounds it
+            point_cloud(depth, cam.intrinsics, cam.extrinsics, spec, frames[i] if spec.color else None, step=i)
+        else:
+            for _ in range(1 + nv):  # the frame and each extra view
+                resize_frames(frames[i][None], s)
+
+    prep = timed(prepare, max(args.repeats, n), sync)
 
     policy.train()
     opt = torch.optim.AdamW(param_groups(policy, 0.0), lr=1e-4, fused=True)  # the Trainer's optimizer
-    b = args.batch
     batch = PolicyBatch(
-        torch.rand(b, to, 3, s, s, device=device),
+        None if policy.uses_point_cloud else torch.rand(b, to, 3, s, s, device=device),
         torch.rand(b, to, 14, device=device),
         torch.rand(b, ta, 14, device=device),
         views=torch.rand(b, to, nv, 3, s, s, device=device) if nv else None,
         instruction=text * b if text else None,
+        points=windows[:b].to(device) if policy.uses_point_cloud else None,
     )
 
-    def step():
+    def train_step():
         loss = policy.loss(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    train = timed(step, args.train_repeats, sync)
+    train = timed(train_step, args.train_repeats, sync)
     return {
         "params_m": sum(p.numel() for p in policy.parameters()) / 1e6,
         "chunk_ms": chunk[0] * 1e3,
         "chunk_cpu_ms": chunk[1] * 1e3,
         "control_steps_per_s": control_rate,
+        "chunks_per_step": chunks_per_step,
         "train_fused_adamw_samples_s": b / train[0],
         "train_fused_adamw_cpu_samples_s": b / train[1],
+        "obs_prep_ms": prep[0] * 1e3,
+        "obs_prep_cpu_ms": prep[1] * 1e3,
     }
 
 
@@ -264,13 +337,13 @@ def worker(args) -> None:
     device = torch.device(args.device)
     rows = {name: bench_one(name, params, args, device) for name in POLICIES}
     registry = get_registry()
-    new = [n for n in NEW_POLICIES if n in registry.names("policy")]  # none in the baseline tree
+    new = [row for row, name in NEW_POLICIES.items() if name in registry.names("policy")]  # none in the baseline
     if new:
         rows["same_run"] = {REFERENCE: bench_any(REFERENCE, params, args, device)}
-        for name in new:
-            rows["same_run"][name] = bench_any(
-                name, registry.get("policy", name).test_params if args.quick else NEW_PARAMS.get(name, {}), args, device
-            )
+        for row in new:
+            name = NEW_POLICIES[row]
+            base = registry.get("policy", name).test_params if args.quick else NEW_PARAMS.get(row, {})
+            rows["same_run"][row] = bench_any(name, {**base, **ROW_PARAMS.get(row, {})}, args, device)
     Path(args.worker).write_text(json.dumps({"code": str(Path(cogrobot.__file__).parent.parent), "rows": rows}))
 
 
@@ -340,6 +413,8 @@ SAME_RUN_METRICS = (  # (key, label, higher is better)
     ("control_steps_per_s", "control steps/s (default controller)", True),
     ("train_fused_adamw_samples_s", "train samples/s, fused AdamW", True),
     ("train_fused_adamw_cpu_samples_s", "train cpu samples/s, fused AdamW", True),
+    ("obs_prep_ms", "observation prep ms per step (resize or point cloud)", False),
+    ("obs_prep_cpu_ms", "observation prep cpu ms per step", False),
 )
 
 
@@ -347,7 +422,9 @@ def report_same_run(rounds: list[dict]) -> dict:
     """NEW_POLICIES against REFERENCE, both measured in each round's worker of this tree."""
     summary = {}
     runs = [r["new"]["same_run"] for r in rounds if "same_run" in r["new"]]
-    for name in [n for n in NEW_POLICIES if runs and n in runs[0]]:
+    names = [n for n in NEW_POLICIES if runs and n in runs[0]]
+    first = names[0] if names else None  # REFERENCE's own prep line goes under the first table only
+    for name in names:
         ref = runs[0][REFERENCE]
         print(
             f"\n{name} ({runs[0][name]['params_m']:.1f} M parameters) against {REFERENCE} "
@@ -361,8 +438,23 @@ def report_same_run(rounds: list[dict]) -> dict:
             b = statistics.median(r[name][key] for r in runs)
             ups = [(r[name][key] / r[REFERENCE][key]) if higher else (r[REFERENCE][key] / r[name][key]) for r in runs]
             up = statistics.median(ups)
-            print(f"| {label} | {a:.3g} | {b:.3g} | x{up:.2f} | {min(ups):.2f}-{max(ups):.2f} |")
+            print(f"| {label} | {a:.3g} | {b:.3g} | x{up:.3g} | {min(ups):.3g}-{max(ups):.3g} |")
             summary[name][key] = {REFERENCE: a, name: b, "ratio": up, "ratios": ups}
+        for who in (REFERENCE, name) if name == first else (name,):  # the prep against the policy's own step
+            share = [r[who]["obs_prep_ms"] * r[who]["control_steps_per_s"] / 1e3 for r in runs]
+            per_chunk = [r[who]["obs_prep_ms"] / (r[who]["chunk_ms"] * r[who]["chunks_per_step"]) for r in runs]
+            cpu = [r[who]["obs_prep_cpu_ms"] / (r[who]["chunk_cpu_ms"] * r[who]["chunks_per_step"]) for r in runs]
+            print(
+                f"{who}: observation prep per step = {statistics.median(share):.1%} of its control step "
+                f"({min(share):.1%}-{max(share):.1%}), x{statistics.median(per_chunk):.3g} its chunk time per step "
+                f"({min(per_chunk):.3g}-{max(per_chunk):.3g}; cpu x{statistics.median(cpu):.3g}; "
+                f"{runs[0][who]['chunks_per_step']:.2g} chunks a step)"
+            )
+            summary[name].setdefault("obs_prep", {})[who] = {
+                "share_of_control_step": statistics.median(share),
+                "over_chunk_per_step": statistics.median(per_chunk),
+                "cpu_over_chunk_cpu_per_step": statistics.median(cpu),
+            }
     return summary
 
 
