@@ -132,6 +132,9 @@ def test_bad_shapes_and_configs_are_one_line_errors():
         build(nheads=3)
     with pytest.raises(ConfigError, match=r"field 'n_action_steps': .*cannot exceed chunk_size \(8\)"):
         build(n_action_steps=9)
+    # the default nheads (4) is checked too: before, this reached torch's bare "embed_dim must be divisible" assert
+    with pytest.raises(ConfigError, match=r"policy 'act': field 'nheads': .*nheads \(4\) must divide hidden_dim \(6\)"):
+        get_registry().get("policy", "act").parse_config({"hidden_dim": 6})
     with pytest.raises(ConfigError, match="policy 'act' has no field 'horizon'; valid fields: .*chunk_size"):
         build(horizon=8)
     frames = policy.predict(torch.rand(1, 1, 3, 48, 40), state[:1])  # other frame sizes are resized to 32

@@ -84,6 +84,22 @@ def test_bad_configs_name_the_field(params, field):
         GoalDiffusionPolicy.parse_config({**TINY, **params})
 
 
+@pytest.mark.parametrize(
+    "params, field",
+    [
+        ({"horizon": 4}, "n_action_steps"),  # the default 8 would not fit a 4-step chunk
+        ({"horizon": 5, "n_action_steps": 4}, "down_dims"),  # the default two levels need an even horizon
+        ({"down_dims": [12, 24]}, "groups"),  # the default 8 groups divide neither width
+    ],
+)
+def test_bad_configs_name_the_field_when_the_other_field_is_left_at_its_default(params, field):
+    for name in ("goal-diffusion", "dp3", "rdt-small"):
+        if field != "n_action_steps" and name == "rdt-small":
+            continue  # no U-Net
+        with pytest.raises(ConfigError, match=f"policy '{name}': field '{field}'"):
+            get_registry().get("policy", name).parse_config(params)
+
+
 def test_normalisers_round_trip_through_checkpoint(tmp_path):
     policy = build("goal-diffusion").eval()
     stats = {

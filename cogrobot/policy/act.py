@@ -67,7 +67,10 @@ class ACTConfig(PolicyConfig):
     )
     hidden_dim: int = Field(128, ge=2, description="d: width of every transformer token (ACT: 512).")
     nheads: int = Field(
-        4, ge=1, description="Attention heads of every transformer layer; must divide hidden_dim (ACT: 8)."
+        4,
+        ge=1,
+        validate_default=True,
+        description="Attention heads of every transformer layer; must divide hidden_dim (ACT: 8).",
     )
     enc_layers: int = Field(2, ge=1, description="Layers of the policy's transformer encoder (ACT: 4).")
     dec_layers: int = Field(

@@ -79,7 +79,10 @@ class DiffusionConfig(PolicyConfig):
     n_obs_steps: int = Field(2, ge=1, description="To: observation frames and joint states in the history.")
     horizon: int = Field(16, ge=1, description="Ta: actions in a predicted chunk, the first for the current step.")
     n_action_steps: int = Field(
-        8, ge=1, description="Actions of each chunk executed before replanning (receding horizon)."
+        8,
+        ge=1,
+        validate_default=True,
+        description="Actions of each chunk executed before replanning (receding horizon).",
     )
     train_timesteps: int = Field(100, ge=2, description="Number of DDPM noise levels used in training.")
     inference_steps: int = Field(10, ge=1, description="DDIM denoising steps per predicted chunk.")
@@ -106,12 +109,18 @@ class DiffusionHeadConfig(DiffusionConfig):
     down_dims: list[int] = Field(
         [64, 128],
         min_length=1,
+        validate_default=True,
         description="U-Net width per level; each level but the "
         "last halves the chunk, so horizon must be divisible by 2**(len(down_dims)-1).",
     )
     step_embed_dim: int = Field(64, ge=2, description="Width of the diffusion-step embedding.")
     kernel_size: int = Field(5, ge=1, description="Temporal convolution kernel of the U-Net (odd).")
-    groups: int = Field(8, ge=1, description="GroupNorm groups in the U-Net; must divide every width in down_dims.")
+    groups: int = Field(
+        8,
+        ge=1,
+        validate_default=True,
+        description="GroupNorm groups in the U-Net; must divide every width in down_dims.",
+    )
 
     @field_validator("down_dims")
     @classmethod
