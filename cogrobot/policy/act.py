@@ -28,12 +28,11 @@ from typing import Literal
 import torch
 from pydantic import Field, ValidationInfo, field_validator
 from torch import nn
-from torch.nn import functional as F
 
 from cogrobot.core import GoalPolicy, PolicyBatch
 from cogrobot.nn import sincos
 from cogrobot.policy.encoders import FEATURE_DIM, ResNet18Encoder
-from cogrobot.policy.model import PolicyConfig, check_finite
+from cogrobot.policy.model import PolicyConfig, check_finite, resize_square
 from cogrobot.policy.normalize import MinMaxNormalizer, fit_action_state
 
 
@@ -230,10 +229,7 @@ class ACTPolicy(GoalPolicy):
         b = images.shape[0]
         if state.shape != (b, 1, self.state_dim):
             raise ValueError(f"state must be ({b}, 1, {self.state_dim}), got {tuple(state.shape)}")
-        frames, s = images[:, 0], self.config.image_size
-        if frames.shape[-2:] != (s, s):
-            frames = F.interpolate(frames, size=(s, s), mode="bilinear", antialias=True, align_corners=False)
-        return frames, self.state_norm.normalize(state[:, 0])
+        return resize_square(images[:, 0], self.config.image_size), self.state_norm.normalize(state[:, 0])
 
     def _check_actions(self, actions: torch.Tensor) -> None:
         k = self.config.chunk_size

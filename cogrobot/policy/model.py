@@ -359,14 +359,21 @@ class ActionDiffusionPolicy(GoalPolicy):
         return denoise
 
 
+def resize_square(images: torch.Tensor, size: int) -> torch.Tensor:
+    """(N, K, H, W) -> (N, K, S, S), S = ``size`` (bilinear with antialiasing; as is when already S): how every
+    image policy brings a frame of another size to its ``image_size``."""
+    if images.shape[-2:] != (size, size):
+        images = F.interpolate(images, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    return images
+
+
 def crop_frames(
     images: torch.Tensor, size: int, crop_ratio: float, augment: bool = False, generator=None
 ) -> torch.Tensor:
-    """(N, K, H, W) -> (N, K, C, C): resized to S = ``size`` if needed (bilinear, antialiased), then cropped to
+    """(N, K, H, W) -> (N, K, C, C): resized to S = ``size`` if needed (:func:`resize_square`), then cropped to
     C = round(crop_ratio * S): at a random place per image with ``augment`` (training), else in the centre. The
     K channels of an image (a goal with its flow frame stacked beside it) share one crop."""
-    if images.shape[-2:] != (size, size):
-        images = F.interpolate(images, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    images = resize_square(images, size)
     c = max(1, round(crop_ratio * size))
     if c == size:
         return images
@@ -417,11 +424,8 @@ class GoalDiffusionPolicy(ActionDiffusionPolicy):
 
     # ------------------------------------------------------------------ conditioning
     def _resized(self, images: torch.Tensor) -> torch.Tensor:
-        """(N, K, H, W) -> (N, K, S, S), S = image_size (bilinear with antialiasing when it is not already S)."""
-        s = self.config.image_size
-        if images.shape[-2:] != (s, s):
-            images = F.interpolate(images, size=(s, s), mode="bilinear", antialias=True, align_corners=False)
-        return images
+        """(N, K, H, W) -> (N, K, S, S), S = image_size (:func:`resize_square`)."""
+        return resize_square(images, self.config.image_size)
 
     def _frames(self, images: torch.Tensor, augment: bool = False, generator=None) -> torch.Tensor:
         """(N, K, H, W) -> (N, K, C, C): resized to S = image_size if needed, then cropped to C = crop_ratio * S.
