@@ -106,6 +106,17 @@ def test_every_view_the_state_and_the_instruction_reach_the_chunk(alternate):
     torch.testing.assert_close(chunk(policy, images[:1], views[:1], state[:1], instruction=TEXTS[:1]), first[:1])
 
 
+def test_alternating_conditions_start_with_the_text_as_rdt_does():
+    """RDT's ACI: blocks 0, 2, ... cross-attend to the language tokens, blocks 1, 3, ... to the image tokens."""
+    policy = build(depth=4)
+    images, views, state = inputs(policy)
+    cond = policy.condition(images, views, state, TEXTS)
+    contexts = policy.denoiser.contexts(cond)
+    assert [ctx is cond.text for ctx, _ in contexts] == [True, False, True, False]
+    assert [ctx is cond.image for ctx, _ in contexts] == [False, True, False, True]
+    assert all(mask is cond.text_mask for _, mask in contexts[0::2]) and all(m is None for _, m in contexts[1::2])
+
+
 def test_training_after_predicting_with_the_same_instruction_works():
     policy = awake(build())
     images, views, state = inputs(policy)

@@ -7,10 +7,11 @@ instruction's text tokens. What it keeps of RDT, at this project's CPU scale:
 - **Action tokens**: [state token | Ta noisy action tokens] with 1-D sin-cos positions, updated by the
   blocks' self-attention; the output layer reads the action tokens back (RDT's sequence is [timestep,
   control frequency, state, actions]: here the timestep drives adaLN, and the frequency is fixed per task).
-- **Alternating condition injection** (RDT's ACI, ``alternate_conditions``): even blocks attend to the image
-  tokens, odd blocks to the text tokens, so neither kind of token crowds out the other; off, every block
-  attends to both. Each block is the project's DiT block (:class:`cogrobot.models.dit.DiTBlock`: adaLN-Zero on
-  the diffusion step, the condition tokens joining the attention as extra keys and values, not updated).
+- **Alternating condition injection** (RDT's ACI, ``alternate_conditions``): even blocks attend to the text
+  tokens, odd blocks to the image tokens (RDT's order: its first block reads the language, its last the
+  images), so neither kind of token crowds out the other; off, every block attends to both. Each block is the
+  project's DiT block (:class:`cogrobot.models.dit.DiTBlock`: adaLN-Zero on the diffusion step, the condition
+  tokens joining the attention as extra keys and values, not updated).
 - **Images**: every view's frames of the To steps go through one shared ResNet-18 (:mod:`cogrobot.policy.encoders`,
   random init or a local file); each cell of its last feature map (S/32 a side) is a token, through an MLP
   adaptor, plus a learned embedding of its view and sin-cos positions of (step, row, column).
@@ -100,8 +101,8 @@ class RDTConfig(DiffusionConfig):
     alternate_conditions: bool = Field(
         True,
         validate_default=True,
-        description="RDT's alternating condition injection: even blocks attend to the image tokens, odd blocks to "
-        "the text tokens (needs depth >= 2); false = every block attends to both.",
+        description="RDT's alternating condition injection: even blocks attend to the text tokens, odd blocks to "
+        "the image tokens, as in RDT (needs depth >= 2); false = every block attends to both.",
     )
     text_encoder: dict[str, Any] = Field(
         {"type": "minilm"},
@@ -185,7 +186,7 @@ class ActionTokenDenoiser(nn.Module):
         if not self.alternate:
             keys = torch.cat([cond.text_mask.new_ones(cond.image.shape[:2]), cond.text_mask], dim=1)
             return [(torch.cat([cond.image, cond.text], dim=1), keys)] * len(self.blocks)
-        return [(cond.image, None) if i % 2 == 0 else (cond.text, cond.text_mask) for i in range(len(self.blocks))]
+        return [(cond.text, cond.text_mask) if i % 2 == 0 else (cond.image, None) for i in range(len(self.blocks))]
 
     def context_kv(self, cond: TokenCondition) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Every block's keys and values of its condition tokens: computed once per chunk when sampling."""
