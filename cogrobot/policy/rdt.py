@@ -249,7 +249,6 @@ class RDTPolicy(ActionDiffusionPolicy):
             action_dim, cfg.horizon, d, cfg.depth, cfg.heads, cfg.mlp_ratio, cfg.alternate_conditions
         )
         self.init_diffusion()
-        self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
     @classmethod
     def components(cls, config: RDTConfig) -> dict[str, tuple[str, str, dict]]:
@@ -277,19 +276,12 @@ class RDTPolicy(ActionDiffusionPolicy):
 
     # ------------------------------------------------------------------ conditioning
     def encode_text(self, instruction: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """B strings -> the frozen encoder's tokens (B, L, Dt) and mask (B, L), cached per instruction.
+        """B strings -> the frozen encoder's tokens (B, L, Dt) and mask (B, L) (:meth:`TextEncoder.encode`, which
+        caches them per instruction).
 
         Encoded outside inference mode, so a cached embedding made while predicting serves training too."""
-        missing = [t for t in dict.fromkeys(instruction) if t not in self._text_cache]
-        if missing:
-            with torch.inference_mode(False), torch.no_grad():
-                tokens, mask = self.text_encoder.encode(missing)
-                for i, text in enumerate(missing):
-                    self._text_cache[text] = (tokens[i].clone(), mask[i].clone())
-        return (
-            torch.stack([self._text_cache[t][0] for t in instruction]),
-            torch.stack([self._text_cache[t][1] for t in instruction]),
-        )
+        with torch.inference_mode(False), torch.no_grad():
+            return self.text_encoder.encode(list(instruction))
 
     def condition(
         self,
