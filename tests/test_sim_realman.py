@@ -224,3 +224,19 @@ def test_bad_task_and_camera_are_one_line_errors():
         RealmanSim({"camera": "wrist", "render": False})
     with pytest.raises(ConfigError, match="extra_cameras.*unknown camera 'head'"):
         RealmanSim({"extra_cameras": ["head"], "render": False})
+
+
+def test_image_size_above_the_default_framebuffer_renders():
+    """The config allows up to 1024 px; MuJoCo's offscreen buffer is 640 x 480 unless the model says more."""
+    s = RealmanSim({"image_size": 512})
+    try:
+        obs = s.reset(0)
+    finally:
+        s.close()
+    assert obs.image.shape == (512, 512, 3) and obs.image.std() > 10
+
+
+def test_geometry_of_an_unknown_camera_names_the_valid_ones(sim):
+    sim.reset(0)
+    with pytest.raises(ConfigError, match="simulator 'realman': geometry: unknown camera 'head'; valid cameras: .*top"):
+        sim.geometry(["head"])

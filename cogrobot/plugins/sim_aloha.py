@@ -63,6 +63,7 @@ class AlohaSim(MujocoArms, Simulator):
     tasks = {k: v[1] for k, v in TASKS.items()}
     has_geometry = True
     test_params = {"task": "transfer-cube", "image_size": 32, "horizon": 50}
+    physics_per_step = PHYSICS_PER_STEP  # 50 Hz: 10 steps of 2 ms
 
     class Config(MujocoArmsConfig):
         task: Literal["transfer-cube", "insertion"] = Field("transfer-cube", description="Bimanual task.")
@@ -74,12 +75,7 @@ class AlohaSim(MujocoArms, Simulator):
 
     def __init__(self, config=None):
         super().__init__(config)
-        from cogrobot.sim.gl import prepare_gl
-
-        prepare_gl()
-        import mujoco
-
-        self._mj = mujoco
+        mujoco = self._start_mujoco()
         cfg = self.config
         self.model = load_model(cfg.task, cfg.fast_render)
         self.data = mujoco.MjData(self.model)
@@ -95,11 +91,10 @@ class AlohaSim(MujocoArms, Simulator):
             acts = {m.actuator(i).trnid[0]: i for i in range(m.nu)}
             self._act[side] = [acts[m.joint(n).id] for n in names]
             self._act[side + "_fingers"] = [acts[m.joint(f"vx300s_{side}/{f}_finger").id] for f in ("left", "right")]
-        self._renderer = mujoco.Renderer(m, cfg.image_size, cfg.image_size) if cfg.render else None
+        self._renderer = self._open_renderer()
         self._geom = {n: m.geom(n).id for n in self._contact_geoms()}
         self.failure: str | None = None
         self._steps = 0
-        self._body_names: tuple[str, ...] | None = None
 
     # -- Simulator ---------------------------------------------------------------------------
     @property
@@ -109,10 +104,6 @@ class AlohaSim(MujocoArms, Simulator):
     @property
     def embodiment(self) -> str:
         return "aloha"
-
-    @property
-    def control_hz(self) -> float:
-        return 1.0 / (PHYSICS_PER_STEP * float(self.model.opt.timestep))  # 50 Hz: 10 steps of 2 ms
 
     def reset(self, seed: int) -> Observation:
         mj, m, d = self._mj, self.model, self.data
@@ -136,23 +127,6 @@ class AlohaSim(MujocoArms, Simulator):
         self.failure, self._steps = None, 0
         return self._observation()
 
-    def step(self, action: np.ndarray) -> Observation:
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (14,):
-            raise ValueError(f"aloha action must have shape (14,), got {action.shape}")
-        if self.failure is None:
-            self._command(action)
-            warned = int(sum(w.number for w in self.data.warning))
-            for _ in range(PHYSICS_PER_STEP):
-                self._mj.mj_step(self.model, self.data)
-            self._steps += 1
-            if not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
-                self.failure = f"simulation unstable at step {self._steps}: NaN or infinite state"
-            elif int(sum(w.number for w in self.data.warning)) > warned:
-                names = [self._mj.mjtWarning(i).name for i, w in enumerate(self.data.warning) if w.number]
-                self.failure = f"simulation unstable at step {self._steps}: MuJoCo warning {', '.join(names)}"
-        return self._observation()
-
     def success(self) -> bool:
         if self.failure is not None:
             return False
@@ -168,26 +142,6 @@ class AlohaSim(MujocoArms, Simulator):
         from cogrobot.sim.aloha_experts import EXPERTS
 
         return EXPERTS[self.config.task]()
-
-    def geometry(self, cameras: list[str] | None = None):
-        """Depth, body ids, body poses and cameras of the current state (see :meth:`Simulator.geometry`).
-
-        One extra render per camera (segmentation colours and the depth buffer read together).
-        """
-        from cogrobot.core.errors import ConfigError
-        from cogrobot.sim.geometry import body_names, render_depth_and_body, scene_geometry
-
-        if self._renderer is None:
-            raise ConfigError("simulator 'aloha': geometry needs rendering (render: true)")
-        r, views = self._renderer, {}
-        for cam in cameras or [self.config.camera]:
-            r.update_scene(self.data, camera=cam)
-            if r._gl_context:
-                r._gl_context.make_current()
-            views[cam] = render_depth_and_body(self.model, r.scene, r._mjr_context, r._rect)
-        if self._body_names is None:
-            self._body_names = body_names(self.model)
-        return scene_geometry(self.model, self.data, views, self._body_names)
 
     # -- state the experts and embodiments use ------------------------------------------------
     def _contact_geoms(self) -> list[str]:

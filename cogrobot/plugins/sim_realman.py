@@ -59,6 +59,7 @@ class RealmanSim(MujocoArms, Simulator):
     tasks = TASKS
     has_geometry = True
     test_params = {"task": "lift-bag", "image_size": 32, "horizon": 50}
+    physics_per_step = PHYSICS_PER_STEP
 
     class Config(MujocoArmsConfig):
         task: Literal["lift-bag", "pull-box"] = Field("lift-bag", description="Bimanual task.")
@@ -71,12 +72,7 @@ class RealmanSim(MujocoArms, Simulator):
 
     def __init__(self, config=None):
         super().__init__(config)
-        from cogrobot.sim.gl import prepare_gl
-
-        prepare_gl()
-        import mujoco
-
-        self._mj = mujoco
+        mujoco = self._start_mujoco()
         cfg = self.config
         self.model = m = scene.load_model(cfg.task, cfg.fast_render)
         self.data = mujoco.MjData(m)
@@ -94,11 +90,10 @@ class RealmanSim(MujocoArms, Simulator):
         self._object_body = m.body(obj).id
         self._object_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == self._object_body}
         self._free = m.jnt_qposadr[m.joint(obj).id]
-        self._renderer = mujoco.Renderer(m, cfg.image_size, cfg.image_size) if cfg.render else None
+        self._renderer = self._open_renderer()
         self.failure: str | None = None
         self._steps = 0
         self._start_x = 0.0
-        self._body_names: tuple[str, ...] | None = None
 
     # -- Simulator ---------------------------------------------------------------------------
     @property
@@ -108,10 +103,6 @@ class RealmanSim(MujocoArms, Simulator):
     @property
     def embodiment(self) -> str:
         return "realman"
-
-    @property
-    def control_hz(self) -> float:
-        return 1.0 / (PHYSICS_PER_STEP * float(self.model.opt.timestep))
 
     def reset(self, seed: int) -> Observation:
         mj, m, d = self._mj, self.model, self.data
@@ -141,23 +132,6 @@ class RealmanSim(MujocoArms, Simulator):
         self.failure, self._steps = None, 0
         return self._observation()
 
-    def step(self, action: np.ndarray) -> Observation:
-        action = np.asarray(action, dtype=np.float64)
-        if action.shape != (16,):
-            raise ValueError(f"realman action must have shape (16,), got {action.shape}")
-        if self.failure is None:
-            self._command(action)
-            warned = int(sum(w.number for w in self.data.warning))
-            for _ in range(PHYSICS_PER_STEP):
-                self._mj.mj_step(self.model, self.data)
-            self._steps += 1
-            if not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
-                self.failure = f"simulation unstable at step {self._steps}: NaN or infinite state"
-            elif int(sum(w.number for w in self.data.warning)) > warned:
-                names = [self._mj.mjtWarning(i).name for i, w in enumerate(self.data.warning) if w.number]
-                self.failure = f"simulation unstable at step {self._steps}: MuJoCo warning {', '.join(names)}"
-        return self._observation()
-
     def success(self) -> bool:
         if self.failure is not None:
             return False
@@ -170,23 +144,6 @@ class RealmanSim(MujocoArms, Simulator):
         from cogrobot.sim.realman_experts import EXPERTS
 
         return EXPERTS[self.config.task]()
-
-    def geometry(self, cameras: list[str] | None = None):
-        """Depth, body ids, body poses and cameras of the current state (see :meth:`Simulator.geometry`)."""
-        from cogrobot.core.errors import ConfigError
-        from cogrobot.sim.geometry import body_names, render_depth_and_body, scene_geometry
-
-        if self._renderer is None:
-            raise ConfigError("simulator 'realman': geometry needs rendering (render: true)")
-        r, views = self._renderer, {}
-        for cam in cameras or [self.config.camera]:
-            r.update_scene(self.data, camera=cam)
-            if r._gl_context:
-                r._gl_context.make_current()
-            views[cam] = render_depth_and_body(self.model, r.scene, r._mjr_context, r._rect)
-        if self._body_names is None:
-            self._body_names = body_names(self.model)
-        return scene_geometry(self.model, self.data, views, self._body_names)
 
     # -- state the experts, tests and embodiment checks use ------------------------------------
     def holding(self, side: str) -> bool:

@@ -1,11 +1,14 @@
-"""What the MuJoCo two-arm simulators (``aloha``, ``realman``) share: reading an arm's joints and grip point,
-its damped-least-squares IK, rendering the observation (the camera plus any ``extra_cameras``), closing
-the renderer, and the config fields of both (:class:`MujocoArmsConfig`: a plugin's ``Config`` adds ``task``
-and ``camera``, whose choices are its own).
+"""What the MuJoCo two-arm simulators (``aloha``, ``realman``) share: the GL setup and ``import mujoco``
+before the model is built (:meth:`MujocoArms._start_mujoco`), a control step (command, physics steps, the
+NaN/warning check that sets ``failure``), ``control_hz``, reading an arm's joints and grip point, its
+damped-least-squares IK, rendering the observation (the camera plus any ``extra_cameras``), the scene
+geometry, closing the renderer, and the config fields of both (:class:`MujocoArmsConfig`: a plugin's
+``Config`` adds ``task`` and ``camera``, whose choices are its own).
 
-A simulator using it sets ``self.model``, ``self.data``, ``self._renderer`` (a ``mujoco.Renderer`` or None),
-``self._qadr[side]`` (the arm's qpos addresses), ``self.layout``, ``self.failure``, a site
-``cogrobot_<side>_ee`` per arm, and implements ``joint_names(side)`` and ``grip_opening(side)``.
+A simulator using it sets ``physics_per_step``, ``self.model``, ``self.data``, ``self._renderer`` (from
+:meth:`MujocoArms._open_renderer`), ``self._qadr[side]`` (the arm's qpos addresses), ``self.layout``,
+``self.failure``, ``self._steps``, a site ``cogrobot_<side>_ee`` per arm, and implements
+``joint_names(side)``, ``grip_opening(side)`` and ``_command(action)`` (the action into ``data.ctrl``).
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ import numpy as np
 from pydantic import Field
 
 from cogrobot.core import ComponentConfig, Observation
+from cogrobot.core.errors import ConfigError, choices, require
+from cogrobot.sim.cameras import camera_names
 
 
 class MujocoArmsConfig(ComponentConfig):
@@ -35,6 +40,74 @@ class MujocoArmsConfig(ComponentConfig):
 
 class MujocoArms:
     """Mixin for a :class:`cogrobot.core.Simulator` over one MuJoCo model with two arms (see the module)."""
+
+    #: physics steps per control step (each plugin sets it)
+    physics_per_step: int
+    _body_names: tuple[str, ...] | None = None  # the model's body names, read at the first geometry()
+
+    def _start_mujoco(self):
+        """Prepare OpenGL (:func:`cogrobot.sim.gl.prepare_gl`) and import mujoco, also kept as ``self._mj``."""
+        from cogrobot.sim.gl import prepare_gl
+
+        prepare_gl()
+        self._mj = require("mujoco", f"simulator '{self.name}'", "sim")
+        return self._mj
+
+    def _open_renderer(self):
+        """The observation renderer, None unless ``render``; the model's offscreen buffer (640 x 480 unless
+        its file says more) grows to ``image_size`` first, so every size the config allows renders."""
+        if not self.config.render:
+            return None
+        size, vis = self.config.image_size, self.model.vis.global_
+        vis.offwidth, vis.offheight = max(vis.offwidth, size), max(vis.offheight, size)
+        return self._mj.Renderer(self.model, size, size)
+
+    @property
+    def control_hz(self) -> float:
+        return 1.0 / (self.physics_per_step * float(self.model.opt.timestep))
+
+    def step(self, action: np.ndarray) -> Observation:
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (self.layout.dim,):
+            raise ValueError(f"{self.name} action must have shape ({self.layout.dim},), got {action.shape}")
+        if self.failure is None:
+            self._command(action)
+            warned = int(sum(w.number for w in self.data.warning))
+            for _ in range(self.physics_per_step):
+                self._mj.mj_step(self.model, self.data)
+            self._steps += 1
+            if not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
+                self.failure = f"simulation unstable at step {self._steps}: NaN or infinite state"
+            elif int(sum(w.number for w in self.data.warning)) > warned:
+                names = [self._mj.mjtWarning(i).name for i, w in enumerate(self.data.warning) if w.number]
+                self.failure = f"simulation unstable at step {self._steps}: MuJoCo warning {', '.join(names)}"
+        return self._observation()
+
+    def geometry(self, cameras: list[str] | None = None):
+        """Depth, body ids, body poses and cameras of the current state (see :meth:`Simulator.geometry`).
+
+        One extra render per camera (segmentation colours and the depth buffer read together).
+        """
+        from cogrobot.sim.geometry import body_names, render_depth_and_body, scene_geometry
+
+        if self._renderer is None:
+            raise ConfigError(f"simulator '{self.name}': geometry needs rendering (render: true)")
+        cameras = cameras or [self.config.camera]
+        valid = camera_names(self.model)
+        for cam in cameras:
+            if cam not in valid:
+                raise ConfigError(
+                    f"simulator '{self.name}': geometry: unknown camera '{cam}'; valid cameras: {choices(valid)}"
+                )
+        r, views = self._renderer, {}
+        for cam in cameras:
+            r.update_scene(self.data, camera=cam)
+            if r._gl_context:
+                r._gl_context.make_current()
+            views[cam] = render_depth_and_body(self.model, r.scene, r._mjr_context, r._rect)
+        if self._body_names is None:
+            self._body_names = body_names(self.model)
+        return scene_geometry(self.model, self.data, views, self._body_names)
 
     def arm_qpos(self, side: str) -> np.ndarray:
         return self.data.qpos[self._qadr[side]].astype(np.float64).copy()
