@@ -240,3 +240,36 @@ def test_geometry_of_an_unknown_camera_names_the_valid_ones(sim):
     sim.reset(0)
     with pytest.raises(ConfigError, match="simulator 'realman': geometry: unknown camera 'head'; valid cameras: .*top"):
         sim.geometry(["head"])
+
+
+def test_lift_bag_success_needs_the_whole_bottom_off_the_table(monkeypatch):
+    """A bag held at both handles but tilted with one end on the table is not lifted (its centre is)."""
+    s = RealmanSim({"task": "lift-bag", "render": False})
+    try:
+        s.reset(0)
+        monkeypatch.setattr(s, "holding", lambda side: True)
+        f, th = s._free, np.radians(30)  # rolled about x: one end up, the other end's bottom corner on the table
+        corner = scene.BAG[1] * np.sin(th) + scene.BAG[2] * np.cos(th)
+        for z, quat, solved in (
+            (corner, [np.cos(th / 2), np.sin(th / 2), 0, 0], False),  # centre 9 cm above "bottom" height
+            (scene.BAG[2] + LIFT_HEIGHT + 0.01, [1, 0, 0, 0], True),  # level, 9 cm up
+        ):
+            s.data.qpos[f : f + 7] = [0.32, 0.0, scene.TABLE_TOP + z, *quat]
+            mujoco.mj_forward(s.model, s.data)
+            assert s.success() is solved, (z, quat)
+    finally:
+        s.close()
+
+
+def test_pull_box_tipped_over_towards_the_robot_is_no_success():
+    """Tipped over its front edge the box's centre moves 10 cm towards the robot; that is not a pull."""
+    s = RealmanSim({"task": "pull-box", "render": False})
+    try:
+        s.reset(0)
+        f, x0 = s._free, s._start_x
+        s.data.qpos[f : f + 3] = [x0 - scene.BOX[0] - scene.BOX[2], s.data.qpos[f + 1], scene.TABLE_TOP + scene.BOX[0]]
+        s.data.qpos[f + 3 : f + 7] = [np.cos(-np.pi / 4), 0.0, np.sin(-np.pi / 4), 0.0]  # -90 deg about y
+        mujoco.mj_forward(s.model, s.data)
+        assert x0 - s.data.xpos[s._object_body][0] > PULL_DISTANCE and not s.success()
+    finally:
+        s.close()

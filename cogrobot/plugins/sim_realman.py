@@ -11,10 +11,12 @@ into ``Observation.views`` (same renderer and size).
 
 Tasks (initial states drawn from ``seed``; the ranges are the ``*_RANGE`` constants):
 - ``lift-bag``: a duffel bag (40 x 16 x 12 cm, 0.5 kg) with a handle bar on top near each end. Success:
-  its bottom is more than ``LIFT_HEIGHT`` above the table and both fingers of each gripper touch it.
+  its bottom (the lowest corner of its body, so a bag tilted with one end on the table does not count) is
+  more than ``LIFT_HEIGHT`` above the table and both fingers of each gripper touch it.
 - ``pull-box``: a box (10 x 16 x 10 cm, 0.5 kg) and, between it and the robot, a 55 cm rope (12 capsules
   of 4 cm on ball joints, 18 mm thick, a 36 mm ball at each end). Success: the box has moved
-  ``PULL_DISTANCE`` towards the robot (along -x) from where it settled after the reset.
+  ``PULL_DISTANCE`` towards the robot (along -x) from where it settled after the reset and stands upright
+  (``BOX_UPRIGHT``: tipped over its front edge, its centre moves 10 cm towards the robot unpulled).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ SETTLE_STEPS = 50  # physics steps after a reset so the objects rest before the 
 START_ARM = np.array([0.0, 0.66, 0.0, 1.73, 0.0, 0.75, 0.0])
 LIFT_HEIGHT = 0.08  # lift-bag: bag bottom above the table top, metres
 PULL_DISTANCE = 0.08  # pull-box: box displacement towards the robot, metres
+BOX_UPRIGHT = 0.9  # pull-box: least cosine between the box's z axis and the world's (tilted < 25 deg)
 #: initial-state ranges (low, high): centre x, centre y, yaw (rad)
 BAG_RANGE = ((0.28, -0.04, -0.26), (0.36, 0.04, 0.26))
 BOX_RANGE = ((0.37, -0.03, -0.2), (0.40, 0.03, 0.2))
@@ -135,10 +138,11 @@ class RealmanSim(MujocoArms, Simulator):
     def success(self) -> bool:
         if self.failure is not None:
             return False
+        pos, rot = self.data.xpos[self._object_body], self.data.xmat[self._object_body].reshape(3, 3)
         if self.config.task == "lift-bag":
-            bottom = float(self.data.xpos[self._object_body][2]) - scene.BAG[2] - scene.TABLE_TOP
+            bottom = float(pos[2] - np.abs(rot[2]) @ scene.BAG) - scene.TABLE_TOP  # the body's lowest corner
             return bottom > LIFT_HEIGHT and all(self.holding(side) for side in scene.SIDES)
-        return self._start_x - float(self.data.xpos[self._object_body][0]) > PULL_DISTANCE
+        return self._start_x - float(pos[0]) > PULL_DISTANCE and float(rot[2, 2]) > BOX_UPRIGHT
 
     def expert(self):
         from cogrobot.sim.realman_experts import EXPERTS
