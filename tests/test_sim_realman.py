@@ -273,3 +273,8 @@ def test_pull_box_tipped_over_towards_the_robot_is_no_success():
         assert x0 - s.data.xpos[s._object_body][0] > PULL_DISTANCE and not s.success()
     finally:
         s.close()
+
+
+def test_scene_of_an_unknown_task_names_the_valid_ones():
+    with pytest.raises(ConfigError, match="realman scene: unknown task 'fold-towel'; valid tasks: lift-bag, pull-box"):
+        scene.build_spec("fold-towel")

@@ -37,7 +37,7 @@ class Waypoint:
     grip: float
 
 
-def _mat2quat(m: np.ndarray) -> np.ndarray:
+def mat2quat(m: np.ndarray) -> np.ndarray:
     """(3, 3) rotation -> (4,) unit quaternion (w, x, y, z)."""
     import mujoco
 
@@ -70,7 +70,7 @@ class ArmTrack:
     """Steps one arm through its waypoints, resolving each segment's target when it starts."""
 
     def __init__(self, pos: np.ndarray, rot: np.ndarray, grip: float, waypoints: list[Waypoint]):
-        self.pos, self.quat, self.grip = np.asarray(pos, float), _mat2quat(rot), float(grip)
+        self.pos, self.quat, self.grip = np.asarray(pos, float), mat2quat(rot), float(grip)
         self.waypoints = list(waypoints)
         self.length = sum(w.steps for w in self.waypoints)
         self._seg, self._k, self._target = -1, 0, None
@@ -89,7 +89,7 @@ class ArmTrack:
             else:
                 pos = wp.pos(sim) if callable(wp.pos) else wp.pos
                 rot = wp.rot(sim) if callable(wp.rot) else wp.rot
-                self._target = (np.asarray(pos, float), _mat2quat(np.asarray(rot, float)))
+                self._target = (np.asarray(pos, float), mat2quat(np.asarray(rot, float)))
             self.grip = float(wp.grip)
         wp = self.waypoints[self._seg]
         self._k += 1

@@ -31,7 +31,9 @@ from importlib import resources
 
 import numpy as np
 
+from cogrobot.core.errors import ConfigError, choices
 from cogrobot.sim.cameras import look_at
+from cogrobot.sim.expert import mat2quat
 
 BASE_Y = {"left": 0.3, "right": -0.3}  # the realman embodiment's default placement, metres
 SIDES = ("left", "right")
@@ -128,15 +130,6 @@ def rpy_matrix(rpy) -> np.ndarray:
     )
 
 
-def mat_quat(m: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation -> (w, x, y, z)."""
-    import mujoco
-
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(m, dtype=np.float64).reshape(9))
-    return q
-
-
 def _spread_mass(geoms: list, volumes: list[float], mass: float) -> None:
     total = sum(volumes)
     for g, v in zip(geoms, volumes):
@@ -156,7 +149,7 @@ def _add_arm(spec, side: str, joints: list[dict]) -> None:
     parent = base
     for i, j in enumerate(joints):
         rot = rpy_matrix(j["rpy"])
-        body = parent.add_body(name=f"{side}/link{i + 1}", pos=j["xyz"], quat=mat_quat(rot), gravcomp=1.0)
+        body = parent.add_body(name=f"{side}/link{i + 1}", pos=j["xyz"], quat=mat2quat(rot), gravcomp=1.0)
         body.add_joint(
             name=f"{side}/{j['name']}",
             type=mujoco.mjtJoint.mjJNT_HINGE,
@@ -370,9 +363,16 @@ def _add_box_and_rope(spec) -> None:
 ROPE_LENGTH = 4 * KNOB + ROPE_SEGMENTS * ROPE_SEGMENT  # ball to ball, outer ends
 
 
+#: task -> what adds its objects to the scene
+TASK_OBJECTS = {"lift-bag": _add_bag, "pull-box": _add_box_and_rope}
+
+
 def build_spec(task: str):
-    """The scene of ``task`` (``lift-bag`` or ``pull-box``) as a ``mujoco.MjSpec``."""
+    """The scene of ``task`` (a key of :data:`TASK_OBJECTS`) as a ``mujoco.MjSpec``."""
     import mujoco
+
+    if task not in TASK_OBJECTS:
+        raise ConfigError(f"realman scene: unknown task '{task}'; valid tasks: {choices(TASK_OBJECTS)}")
 
     spec = mujoco.MjSpec()
     spec.modelname = f"realman_{task}"
@@ -388,12 +388,7 @@ def build_spec(task: str):
     joints = read_arm(urdf_path().read_text())
     for side in SIDES:
         _add_arm(spec, side, joints)
-    if task == "lift-bag":
-        _add_bag(spec)
-    elif task == "pull-box":
-        _add_box_and_rope(spec)
-    else:
-        raise ValueError(f"unknown realman task '{task}'")
+    TASK_OBJECTS[task](spec)
     for name, (pos, target, fovy) in CAMERAS.items():
         spec.worldbody.add_camera(name=name, pos=pos, xyaxes=look_at(pos, target), fovy=fovy)
     return spec
