@@ -16,7 +16,7 @@ from cogrobot.plugins.embodiment_realman import RealmanEmbodiment
 from cogrobot.plugins.sim_realman import LIFT_HEIGHT, PULL_DISTANCE, RealmanSim
 from cogrobot.sim import realman_scene as scene
 from cogrobot.sim.demos import run_expert
-from cogrobot.sim.stability import KINDS, Limits, random_action_episodes
+from cogrobot.sim.stability import KINDS, Limits, random_action_episodes, random_episode
 
 
 @pytest.fixture(scope="module")
@@ -278,3 +278,12 @@ def test_pull_box_tipped_over_towards_the_robot_is_no_success():
 def test_scene_of_an_unknown_task_names_the_valid_ones():
     with pytest.raises(ConfigError, match="realman scene: unknown task 'fold-towel'; valid tasks: lift-bag, pull-box"):
         scene.build_spec("fold-towel")
+
+
+def test_stability_bad_kind_or_count_names_the_argument(sim):
+    with pytest.raises(ValueError, match="unknown kind 'wave'; valid kinds: uniform, walk, noisy-expert"):
+        random_episode(sim, 0, 5, "wave")
+    with pytest.raises(ValueError, match="steps must be at least 1, got 0"):
+        random_episode(sim, 0, 0, "walk")
+    with pytest.raises(ValueError, match="episodes must be at least 1, got 0"):
+        random_action_episodes(sim, 0, 5)

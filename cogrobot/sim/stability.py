@@ -8,14 +8,16 @@ random joint-position actions, of three kinds in turn:
   [0, 1] (a full-range jump each control step: the actuators' torque limits are all that holds it);
 - ``walk``: a random walk from the start pose (steps of up to ``walk_step`` rad a control step);
 - ``noisy-expert``: the scripted expert's action plus Gaussian noise (``noise`` rad on every joint)
-  and a gripper that flips open or shut with probability 0.05 a step, so the arms reach, push,
-  grasp and drop the objects instead of waving in the air (the expert's plan is followed until it
-  ends, then the last action is held, noise included).
+  so the arms reach, push, grasp and drop the objects instead of waving in the air (the expert's plan
+  is followed until it ends, then the last action is held, noise included).
+
+In ``walk`` and ``noisy-expert`` each gripper is also set fully open or shut (even odds) with
+probability 0.05 a step.
 
 After every step it reads: the simulator's ``failure`` (NaN/inf state or a new MuJoCo warning), the
 deepest contact penetration, the fastest free body (linear speed) and joint, and whether every body
-is still inside the room. An episode is *exploding* when penetration exceeds ``max_penetration`` or
-a free body moves faster than ``max_speed`` (thresholds: :class:`Limits`).
+is still inside the room (no coordinate beyond ``room``). An episode is *exploding* when penetration
+exceeds ``max_penetration`` or a free body moves faster than ``max_speed`` (thresholds: :class:`Limits`).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 class Limits:
     max_penetration: float = 0.02  # metres: deeper contact = exploding
     max_speed: float = 5.0  # m/s of any free body's centre
-    room: float = 3.0  # every body within this distance of the origin (m)
+    room: float = 3.0  # every body's x, y and z within this distance of the origin (m): a cube, not a ball
 
 
 def _free_bodies(model) -> list[int]:
@@ -48,6 +50,10 @@ def random_episode(
     """One random-action episode; the worst values seen and why it counts as unstable or exploding ('' if not)."""
     import mujoco
 
+    if kind not in KINDS:
+        raise ValueError(f"random_episode: unknown kind '{kind}'; valid kinds: {', '.join(KINDS)}")
+    if steps < 1:
+        raise ValueError(f"random_episode: steps must be at least 1, got {steps}")
     rng = np.random.default_rng(seed)
     obs = sim.reset(seed)
     m, d = sim.model, sim.data
@@ -109,6 +115,8 @@ def random_action_episodes(
     sim, episodes: int, steps: int, first_seed: int = 0, limits: Limits = Limits(), progress=None
 ) -> dict:
     """``episodes`` random-action episodes (the :data:`KINDS` in turn); counts and worst values."""
+    if episodes < 1:
+        raise ValueError(f"random_action_episodes: episodes must be at least 1, got {episodes}")
     t0, c0 = time.perf_counter(), time.process_time()
     rows = []
     for k in range(episodes):
