@@ -287,3 +287,12 @@ def test_stability_bad_kind_or_count_names_the_argument(sim):
         random_episode(sim, 0, 0, "walk")
     with pytest.raises(ValueError, match="episodes must be at least 1, got 0"):
         random_action_episodes(sim, 0, 5)
+
+
+def test_look_at_refuses_a_camera_looking_straight_down():
+    from cogrobot.sim.cameras import look_at
+
+    with pytest.raises(ValueError, match="no image x axis"):
+        look_at((0.3, 0.0, 1.4), (0.3, 0.0, -0.2))
+    x, y = np.array(look_at(*scene.CAMERAS["top"][:2])).reshape(2, 3)  # tilted a little: fine
+    assert np.isfinite([*x, *y]).all() and abs(x @ y) < 1e-9

@@ -14,10 +14,16 @@ from cogrobot.core.errors import ConfigError, choices
 
 
 def look_at(pos, target) -> list[float]:
-    """MuJoCo ``xyaxes`` of a camera at ``pos`` looking at ``target`` with world z up."""
+    """MuJoCo ``xyaxes`` of a camera at ``pos`` looking at ``target`` with world z up.
+
+    A ValueError for a camera on its target or looking straight up or down (world z gives no image x axis
+    then: tilt it a little, as the realman scene's ``top`` camera is).
+    """
     z = np.asarray(pos, float) - np.asarray(target, float)
-    z /= np.linalg.norm(z)
     x = np.cross([0.0, 0.0, 1.0], z)
+    if np.linalg.norm(x) < 1e-9 * max(1.0, float(np.linalg.norm(z))):
+        raise ValueError(f"look_at: a camera at {list(pos)} looking at {list(target)} has no image x axis with z up")
+    z /= np.linalg.norm(z)
     x /= np.linalg.norm(x)
     return [*x, *np.cross(z, x)]
 
