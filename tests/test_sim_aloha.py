@@ -127,3 +127,22 @@ def test_importing_triton_users_after_a_render_does_not_crash_the_process():
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "ok (64, 64, 3)" in done.stdout
+
+
+def test_prepare_gl_warns_when_mujoco_chose_its_gl_backend_first(monkeypatch):
+    """mujoco reads MUJOCO_GL once, on import: set after that, the egl default does nothing, so say so."""
+    import warnings
+
+    import mujoco  # noqa: F401  (imported before prepare_gl)
+
+    from cogrobot.sim import gl
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.setattr(gl, "_done", False)
+    with pytest.warns(RuntimeWarning, match="MUJOCO_GL=egl"):
+        gl.prepare_gl()
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    monkeypatch.setattr(gl, "_done", False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gl.prepare_gl()  # set before: no warning

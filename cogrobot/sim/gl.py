@@ -1,6 +1,9 @@
 """What a process does once before its first MuJoCo OpenGL context (every simulator plugin that renders calls it).
 
-- ``MUJOCO_GL`` defaults to ``egl`` (headless; a value the user set is left alone).
+- ``MUJOCO_GL`` defaults to ``egl`` (headless; a value the user set is left alone). mujoco reads it once, when
+  it is first imported: if that happened before this call with the variable unset, mujoco has picked its own
+  default (GLFW, which needs a display) and this can no longer change it, so it warns (set ``MUJOCO_GL=egl``
+  in the environment, or build the simulator before anything imports mujoco).
 - triton's LLVM is loaded first, when triton is installed (torch's CUDA wheels bring it; diffusers and
   torchvision import it): on a machine without a GPU, MuJoCo's EGL context runs on Mesa's llvmpipe, which
   loads the system's LLVM, and loading ``triton/_C/libtriton.so`` after that segfaults the process (seen
@@ -14,6 +17,8 @@ from __future__ import annotations
 import ctypes
 import importlib.util
 import os
+import sys
+import warnings
 from pathlib import Path
 
 _done = False
@@ -25,6 +30,13 @@ def prepare_gl() -> None:
     if _done:
         return
     _done = True
+    if "MUJOCO_GL" not in os.environ and "mujoco" in sys.modules:
+        warnings.warn(
+            "mujoco was imported before cogrobot.sim.gl.prepare_gl with MUJOCO_GL unset, so it uses its default "
+            "GL backend (GLFW, needs a display); set MUJOCO_GL=egl in the environment for headless rendering",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     os.environ.setdefault("MUJOCO_GL", "egl")
     spec = importlib.util.find_spec("triton")
     if spec is None or spec.origin is None:
