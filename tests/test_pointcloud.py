@@ -8,7 +8,7 @@ import pytest
 from cogrobot.core.errors import DataError
 from cogrobot.data.episodes import write_episode
 from cogrobot.data.geometry import read_depth, write_episode_with_geometry
-from cogrobot.data.pointcloud import PointCloudSpec, point_cloud, point_clouds
+from cogrobot.data.pointcloud import PointCloudSpec, back_project, point_cloud, point_clouds
 from cogrobot.data.synthetic import synthetic_episode, synthetic_geometry
 
 S, F = 16, 10.0  # image side, focal length in pixels
@@ -78,6 +78,38 @@ def test_farthest_point_sampling_spreads_and_is_deterministic_under_a_seed():
     steps = np.array([5, 9])
     both = point_clouds(np.stack([depth, depth]), K, np.stack([DOWN, DOWN]), spec, seed=3, steps=steps)
     np.testing.assert_array_equal(both[1], point_cloud(depth, K, DOWN, spec, seed=3, step=9))
+
+
+def textbook_fps(points, n, start):
+    """Farthest-point sampling one pick at a time: float32 squared distances summed x + y + z, the first on a tie."""
+    nearest, picks = np.full(len(points), np.inf, np.float32), [start]
+    for _ in range(n - 1):
+        nearest = np.minimum(nearest, ((points - points[picks[-1]]) ** 2).sum(-1))
+        picks.append(int(nearest.argmax()))
+    return points[picks]
+
+
+def test_sampling_is_exact_farthest_point_sampling_on_random_depth():
+    """Random depths (one frame rounded to float16 as the controller stores it: many exact ties), NaN pixels,
+    steps with different point counts sampled in one batch: each cloud is the textbook one, alone or batched."""
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 3.0, (3, S, S)).astype(np.float32)
+    depth[1] = depth[1].astype(np.float16)
+    depth[2, :6] = 5.0  # far away: step 2 holds fewer points than the others
+    depth[rng.random(depth.shape) < 0.1] = np.nan
+    ext = np.tile(DOWN, (3, 1, 1)).astype(np.float64)
+    ext[:, :2, 3] = rng.uniform(-0.3, 0.3, (3, 2))
+    spec = PointCloudSpec(num_points=64, workspace=(-1.5, -1.5, -1.5, 1.5, 1.5, 0.4))
+    world = back_project(depth, K, ext)
+    batch = point_clouds(depth, K, ext, spec, seed=4, steps=np.array([0, 1, 2]))
+    counts = []
+    for t in range(3):
+        inside = np.all((world[t] >= np.float32(spec.workspace[:3])) & (world[t] <= np.float32(spec.workspace[3:])), -1)
+        points, counts = world[t][inside], counts + [int(inside.sum())]
+        want = textbook_fps(points, spec.num_points, int(np.random.default_rng((4, t)).integers(len(points))))
+        np.testing.assert_array_equal(batch[t], want)
+        np.testing.assert_array_equal(point_cloud(depth[t], K, ext[t], spec, seed=4, step=t), want)
+    assert counts[2] < min(counts[:2]) and spec.num_points < min(counts), counts
 
 
 def test_depth_is_read_from_episodes_with_geometry_and_refused_with_a_hint_without(tmp_path):

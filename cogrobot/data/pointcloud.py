@@ -17,8 +17,8 @@ world). A pixel becomes a point when it lies inside the workspace box (``x_min, 
 x_max, y_max, z_max``); background pixels (the far clipping distance) and NaN depths never do.
 Farthest-point sampling then picks N of them, starting from a point drawn from
 ``numpy.random.default_rng((seed, step))``, so a cloud is a function of (depth, camera, seed, step)
-only. It runs over all steps at once (one vectorised torch update of every step's distances per
-picked point). With fewer than N points in the box, points repeat; with none the step is an error.
+only. It runs over a batch of steps at once (one vectorised numpy update of every step's distances
+per picked point). With fewer than N points in the box, points repeat; with none the step is an error.
 """
 
 from __future__ import annotations
@@ -67,32 +67,33 @@ def back_project(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarr
     return np.einsum("tij,tpj->tpi", e[:, :3, :3], cam) + e[:, None, :3, 3]
 
 
-def farthest_point_sample(points, count, n: int, starts):
-    """Indices (B, n) of ``n`` farthest points of each row of ``points`` (B, M, 3) torch, of which the first
-    ``count`` (B,) are real (the rest is padding, never picked); each row starts at ``starts`` (B,).
+def farthest_point_sample(points: np.ndarray, count: np.ndarray, n: int, starts: np.ndarray) -> np.ndarray:
+    """Indices (B, n) of ``n`` farthest points of each row of ``points`` (B, M, 3) float32, of which the first
+    ``count`` (B,) are real (the rest is padding, never picked if finite); each row starts at ``starts`` (B,).
 
-    Once a row's real points are all picked, its distances are 0 and it repeats its first real point.
-    Each of the n updates is a handful of in-place (B, M) operations on the coordinates held apart
-    (three times faster than reducing a (B, M, 3) difference).
+    Exact farthest-point sampling: each pick is the point whose squared distance to its nearest earlier pick
+    is largest (the first such point on a tie). Once a row's real points are all picked, its distances are 0
+    and it repeats its first real point. Each of the n updates is six numpy operations, in place on arrays
+    allocated once, with the coordinates held apart: the float32 squared distance to the newest pick, summed
+    x + y + z, the running minimum and its argmax (about 4x less CPU for one 64 x 64 step than the torch loop
+    it replaced, whose fused multiply-add can break near-ties the other way: benchmarks/bench_pointcloud.py).
     """
-    import torch
-
     b, m, _ = points.shape
-    rows, xyz = torch.arange(b), points.permute(2, 0, 1).contiguous()  # (3, B, M)
-    dist = torch.full((b, m), float("inf"))
-    dist[torch.arange(m)[None, :] >= count[:, None]] = -1.0  # padding: below any real distance
-    picked = torch.empty((b, n), dtype=torch.long)
-    current, d, tmp = starts.clone(), torch.empty(b, m), torch.empty(b, m)
+    xyz = np.ascontiguousarray(np.moveaxis(points, 2, 0), dtype=np.float32)  # (3, B, M)
+    dist = np.full((b, m), np.inf, np.float32)  # each point's squared distance to its nearest pick
+    dist[np.arange(m)[None, :] >= np.asarray(count)[:, None]] = -1.0  # padding: below any real distance
+    picked = np.empty((n, b), np.int64)
+    diff, d, rows = np.empty((3, b, m), np.float32), np.empty((b, m), np.float32), np.arange(b)
+    current = np.asarray(starts, np.int64)
     for i in range(n):
-        picked[:, i] = current
-        c = points[rows, current]  # (B, 3): the newest pick of each row
-        torch.sub(xyz[0], c[:, 0:1], out=d).square_()
-        for axis in (1, 2):
-            torch.sub(xyz[axis], c[:, axis : axis + 1], out=tmp)
-            d.addcmul_(tmp, tmp)  # d: squared distance to the newest pick
-        torch.minimum(dist, d, out=dist)
+        picked[i] = current
+        np.subtract(xyz, xyz[:, rows, current, None], out=diff)  # (3, B, M) minus each row's newest pick
+        np.square(diff, out=diff)
+        np.add(diff[0], diff[1], out=d)
+        np.add(d, diff[2], out=d)  # d: squared distance to the newest pick
+        np.minimum(dist, d, out=dist)
         current = dist.argmax(1)
-    return picked
+    return picked.T
 
 
 def point_clouds(
@@ -134,8 +135,6 @@ def point_clouds(
 
 def _clouds(depth, intrinsics, extrinsics, spec, rgb, seed, steps, source) -> np.ndarray:
     """:func:`point_clouds` of a few steps; ``rgb`` (T, H*W, 3) or None."""
-    import torch
-
     world = back_project(depth, intrinsics, extrinsics)  # (T, HW, 3)
     box = np.asarray(spec.workspace, dtype=np.float32)
     inside = np.all((world >= box[:3]) & (world <= box[3:]), axis=-1)  # (T, HW); NaN compares False
@@ -149,10 +148,9 @@ def _clouds(depth, intrinsics, extrinsics, spec, rgb, seed, steps, source) -> np
     # Real points first in each row (stable: pixel order kept), padded to the largest count.
     order = np.argsort(~inside, axis=1, kind="stable")[:, : int(count.max())]  # (T, M) pixel indices
     pts = np.take_along_axis(world, order[..., None], axis=1)  # (T, M, 3)
+    pts[np.arange(pts.shape[1]) >= count[:, None]] = 0.0  # padding (pixels outside the box, NaN ones too): finite
     starts = np.array([np.random.default_rng((seed, int(s))).integers(c) for s, c in zip(steps, count)])
-    idx = farthest_point_sample(
-        torch.from_numpy(np.ascontiguousarray(pts)), torch.from_numpy(count), spec.num_points, torch.from_numpy(starts)
-    ).numpy()  # (T, N) into the compacted rows
+    idx = farthest_point_sample(pts, count, spec.num_points, starts)  # (T, N) into the compacted rows
     pixels = np.take_along_axis(order, idx, axis=1)  # (T, N) pixel indices
     out = np.take_along_axis(world, pixels[..., None], axis=1)  # (T, N, 3)
     if rgb is not None:
