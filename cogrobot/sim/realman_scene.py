@@ -19,8 +19,8 @@ Gripper frame (``cogrobot_<side>_ee``: the flange frame moved along its z): z po
 gripper, the fingers slide along y, x = y cross z.
 
 Collision groups (contype / conaffinity bits): table, objects, palms and fingers 1/1; arm links 2/1
-(they touch the table, objects and the other arm's gripper, not each other); rope segments 4/1 (the
-table, the box and the grippers, not themselves nor the arm links).
+(they touch the table, objects and the grippers, their own arm's too but for link 7, which carries it; not
+each other); rope segments 4/1 (the table, the box and the grippers, not themselves nor the arm links).
 """
 
 from __future__ import annotations
