@@ -861,8 +861,8 @@ plugins:
     alternate_conditions:
       type: bool
       default: true
-      description: 'RDT''s alternating condition injection: even blocks attend to the image tokens, odd
-        blocks to the text tokens (needs depth >= 2); false = every block attends to both.'
+      description: 'RDT''s alternating condition injection: even blocks attend to the text tokens, odd
+        blocks to the image tokens, as in RDT (needs depth >= 2); false = every block attends to both.'
     text_encoder:
       type: dict[str, Any]
       default:
