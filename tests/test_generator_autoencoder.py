@@ -183,14 +183,15 @@ def test_builtin_autoencoder_paths_resolve_inside_the_package_and_unknown_names_
 
 
 def test_the_shipped_autoencoder_loads_frozen_and_checked_into_the_default_generator():
-    """builtin:dit-small-ae-aloha-64 (opt-in; docs/training.md): the embedded default's generator takes it as is."""
+    """builtin:dit-small-ae-aloha-64 (the embedded default's; docs/training.md): its generator loads it frozen."""
     from cogrobot.config import load_config
     from cogrobot.weights import builtin_weights, read_weights, resolve_weights_path
 
     assert "dit-small-ae-aloha-64" in builtin_weights()
     path = resolve_weights_path("builtin:dit-small-ae-aloha-64")
     assert (path.parent / "provenance.json").is_file()  # how it was trained: command, commit, data, steps
-    params = {**load_config(None).generator.params, "autoencoder_path": "builtin:dit-small-ae-aloha-64"}
+    params = load_config(None).generator.params
+    assert params["autoencoder_path"] == "builtin:dit-small-ae-aloha-64"
     gen = get_registry().get("generator", "dit-small")(params, text_dim=384)
     shipped = read_weights(path)
     assert all(torch.equal(gen.autoencoder.state_dict()[k], v) for k, v in shipped.items())
