@@ -24,7 +24,7 @@ from pydantic import Field
 from cogrobot.core import ActionLayout, Observation, Simulator
 from cogrobot.hookspecs import hookimpl
 from cogrobot.sim.aloha_scene import EE_OFFSET, TASKS, model_path
-from cogrobot.sim.cameras import camera_names, check_cameras, look_at
+from cogrobot.sim.cameras import look_at
 from cogrobot.sim.mujoco_arms import MujocoArms, MujocoArmsConfig
 
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
@@ -79,8 +79,7 @@ class AlohaSim(MujocoArms, Simulator):
         cfg = self.config
         self.model = load_model(cfg.task, cfg.fast_render)
         self.data = mujoco.MjData(self.model)
-        cams = camera_names(self.model)
-        check_cameras("aloha", cfg.camera, list(cfg.extra_cameras), cams)
+        self._check_cameras()
         self.layout = ActionLayout(left_arm=6, right_arm=6)
         m = self.model
         self._qadr, self._fingers, self._act = {}, {}, {}

@@ -29,7 +29,6 @@ from pydantic import Field
 from cogrobot.core import ActionLayout, Observation, Simulator
 from cogrobot.hookspecs import hookimpl
 from cogrobot.sim import realman_scene as scene
-from cogrobot.sim.cameras import camera_names, check_cameras
 from cogrobot.sim.mujoco_arms import MujocoArms, MujocoArmsConfig
 
 TASKS = {
@@ -79,8 +78,7 @@ class RealmanSim(MujocoArms, Simulator):
         cfg = self.config
         self.model = m = scene.load_model(cfg.task, cfg.fast_render)
         self.data = mujoco.MjData(m)
-        cams = camera_names(m)
-        check_cameras("realman", cfg.camera, list(cfg.extra_cameras), cams)
+        self._check_cameras()
         self.layout = ActionLayout(left_arm=7, right_arm=7)
         self._qadr, self._fingers, self._act, self._finger_act = {}, {}, {}, {}
         for side in scene.SIDES:

@@ -5,7 +5,8 @@ damped-least-squares IK, rendering the observation (the camera plus any ``extra_
 geometry, closing the renderer, and the config fields of both (:class:`MujocoArmsConfig`: a plugin's
 ``Config`` adds ``task`` and ``camera``, whose choices are its own).
 
-A simulator using it sets ``physics_per_step``, ``self.model``, ``self.data``, ``self._renderer`` (from
+A simulator using it sets ``physics_per_step``, ``self.model``, ``self.data``, calls
+:meth:`MujocoArms._check_cameras` once the model is built, sets ``self._renderer`` (from
 :meth:`MujocoArms._open_renderer`), ``self._qadr[side]`` (the arm's qpos addresses), ``self.layout``,
 ``self.failure``, ``self._steps``, a site ``cogrobot_<side>_ee`` per arm, and implements
 ``joint_names(side)``, ``grip_opening(side)`` and ``_command(action)`` (the action into ``data.ctrl``).
@@ -18,7 +19,7 @@ from pydantic import Field
 
 from cogrobot.core import ComponentConfig, Observation
 from cogrobot.core.errors import ConfigError, choices, require
-from cogrobot.sim.cameras import camera_names
+from cogrobot.sim.cameras import camera_names, check_cameras
 
 
 class MujocoArmsConfig(ComponentConfig):
@@ -52,6 +53,12 @@ class MujocoArms:
         prepare_gl()
         self._mj = require("mujoco", f"simulator '{self.name}'", "sim")
         return self._mj
+
+    def _check_cameras(self) -> None:
+        """Keep the model's camera names (``self._camera_names``) and check the config's ``camera`` and
+        ``extra_cameras`` against them (:func:`cogrobot.sim.cameras.check_cameras`)."""
+        self._camera_names = camera_names(self.model)
+        check_cameras(self.name, self.config.camera, list(self.config.extra_cameras), self._camera_names)
 
     def _open_renderer(self):
         """The observation renderer, None unless ``render``; the model's offscreen buffer (640 x 480 unless
@@ -93,11 +100,11 @@ class MujocoArms:
         if self._renderer is None:
             raise ConfigError(f"simulator '{self.name}': geometry needs rendering (render: true)")
         cameras = cameras or [self.config.camera]
-        valid = camera_names(self.model)
         for cam in cameras:
-            if cam not in valid:
+            if cam not in self._camera_names:
                 raise ConfigError(
-                    f"simulator '{self.name}': geometry: unknown camera '{cam}'; valid cameras: {choices(valid)}"
+                    f"simulator '{self.name}': geometry: unknown camera '{cam}'; "
+                    f"valid cameras: {choices(self._camera_names)}"
                 )
         r, views = self._renderer, {}
         for cam in cameras:
