@@ -35,12 +35,11 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import time
 from contextlib import contextmanager
 
 import numpy as np
 import torch
-from bench_policy import EVERY_PIXEL  # the box bench_policy's dp3 rows use: every pixel is a point
+from bench_policy import EVERY_PIXEL, timed  # the box bench_policy's dp3 rows use (every pixel a point); its timer
 
 from cogrobot.data import pointcloud
 from cogrobot.data.pointcloud import PointCloudSpec, point_cloud, point_clouds
@@ -114,17 +113,6 @@ def is_fps(cloud, points, rtol: float = 1e-5) -> bool:
     return True
 
 
-def cpu_wall(fn, repeats: int) -> tuple[float, float]:
-    """Median (process CPU, wall) seconds of ``fn(i)`` for i in range(repeats)."""
-    cpu, wall = [], []
-    for i in range(repeats):
-        c0, t0 = time.process_time(), time.perf_counter()
-        fn(i)
-        cpu.append(time.process_time() - c0)
-        wall.append(time.perf_counter() - t0)
-    return statistics.median(cpu), statistics.median(wall)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes and one round, to check the script runs")
@@ -180,17 +168,25 @@ def main() -> None:
         f"cloud of this tree and the reference's where they differ ({len(differ)}): {'yes' if exact else 'NO'}"
     )
 
-    def observation(i):
-        t = i % steps
+    step = [0]
+
+    def observation():  # round-robin over the stream's steps
+        t = step[0] % steps
+        step[0] += 1
         point_cloud(depth16[t], k, ext[t], spec, step=t)
+
+    def nosync():
+        pass
 
     rows = {"observation": {"ref": [], "new": []}, "dataset": {"ref": [], "new": []}}
     for r in range(rounds):
         for which in ("ref", "new") if r % 2 == 0 else ("new", "ref"):
             with sampler(reference_fps if which == "ref" else None):
-                observation(0)  # warm-up
-                rows["observation"][which].append(cpu_wall(observation, steps))
-                cpu, wall = cpu_wall(lambda _: point_clouds(depth, k, ext, spec), 1)
+                observation()  # warm-up
+                step[0] = 0
+                wall, cpu = timed(observation, steps, nosync, warmup=0)
+                rows["observation"][which].append((cpu, wall))
+                wall, cpu = timed(lambda: point_clouds(depth, k, ext, spec), 1, nosync, warmup=0)
                 rows["dataset"][which].append((cpu / steps, wall / steps))
 
     head = " ".join(f"{h:>8}" for h in ("ref cpu", "new cpu", "ref/new"))
