@@ -643,6 +643,132 @@ plugins:
       description: MLP over the normalised joint state (ReLU between layers, DP3's 64-64); [] = the state
         as is.
 - kind: policy
+  name: goal-act
+  module: cogrobot.policy.act
+  class: GoalACTPolicy
+  version: 0.1.0
+  config:
+    val_fraction:
+      type: float
+      default: 0.0
+      description: 'Training: fraction of the episode files held out (split by name with data.seed, as
+        ''cogrobot data prepare'' splits) and scored by open-loop action error every train.eval_every
+        steps; the normalisers are fitted on the rest. 0 = train on every episode.'
+    goal_encoder_weights:
+      type: str | None
+      default: null
+      description: Local safetensors file of torchvision resnet18 weights for the goal encoder; null =
+        random init. Never downloaded.
+    goal_horizon:
+      type: int
+      default: 32
+      description: 'n_max: training goals are frame t+n, n ~ U{1..n_max}, of the same episode. The default
+        is a 17-frame predicted clip at frame interval 2 (16 x 2 steps); a planner should pick goals this
+        far ahead.'
+    goal_flow:
+      type: Literal['none']
+      default: none
+      description: goal-act sees the goal image only (the predicted flow frame is goal-diffusion's).
+    goal_source:
+      type: Literal['real', 'planner']
+      default: real
+      description: 'Training goals: ''real'' = the episode''s own frame t+n; ''planner'' = a frame the
+        planner predicted on the training episode (goal_cache): of the latest plan made at or before t,
+        the frame closest to t+n (or frame planner_goal_frame).'
+    goal_cache:
+      type: str | None
+      default: null
+      description: 'Training: goal cache folder from ''cogrobot policy goals'' (the planner''s predictions
+        on the training episodes); needed by goal_source ''planner'' and by goal_flow.'
+    real_goal_fraction:
+      type: float
+      default: 0.0
+      description: 'With goal_source ''planner'': fraction of training samples that get the real frame
+        t+n instead (drawn per sample and epoch).'
+    planner_goal_frame:
+      type: int | None
+      default: null
+      description: 'With goal_source ''planner'': always this frame index of the latest plan (negative
+        counts from the end; as ''cogrobot eval --goal-frame''); null = the frame closest to t+n.'
+    goal_augment:
+      type: float
+      default: 0.0
+      description: 'Training: strength of random goal-image augmentation (shift up to 8%, Gaussian blur
+        up to sigma 1.5 px, brightness/contrast/saturation +-20%, pixel noise up to std 0.05, all at strength
+        1); 0 = none.'
+    image_size:
+      type: int
+      default: 64
+      description: Side of the square frames (resized to it); the ResNet-18 map is image_size/32 a side.
+    encoder_norm:
+      type: Literal['group', 'batch']
+      default: group
+      description: 'Norm layers of the ResNet-18: ''group'' replaces BatchNorm by GroupNorm, ''batch''
+        keeps it.'
+    obs_encoder_weights:
+      type: str | None
+      default: null
+      description: 'Local safetensors file of torchvision resnet18 weights for the backbone (ACT: ImageNet);
+        null = random init. Never downloaded.'
+    chunk_size:
+      type: int
+      default: 32
+      description: 'k: actions in a predicted chunk, the first for the current step (ACT: 100).'
+    n_action_steps:
+      type: int | None
+      default: null
+      description: 'Without temporal ensembling: actions of each chunk executed before the next prediction
+        (receding horizon); null = the whole chunk.'
+    temporal_ensemble:
+      type: float | None
+      default: 0.01
+      description: 'Deployment: predict a chunk every step and execute the weighted mean of every chunk''s
+        action for that step, weights exp(-m i) with i = 0 the oldest prediction; this is m (ACT: 0.01).
+        null = receding horizon with n_action_steps. ''cogrobot eval --temporal-ensemble'' overrides it.'
+    hidden_dim:
+      type: int
+      default: 128
+      description: 'd: width of every transformer token (ACT: 512).'
+    nheads:
+      type: int
+      default: 4
+      description: 'Attention heads of every transformer layer; must divide hidden_dim (ACT: 8).'
+    enc_layers:
+      type: int
+      default: 2
+      description: 'Layers of the policy''s transformer encoder (ACT: 4).'
+    dec_layers:
+      type: int
+      default: 1
+      description: 'Layers of the transformer decoder (ACT''s command line: 7, of which its code uses
+        only the first; LeRobot uses 1 to match).'
+    vae_enc_layers:
+      type: int
+      default: 2
+      description: 'Layers of the CVAE encoder (training only; ACT: 4).'
+    dim_feedforward:
+      type: int
+      default: 512
+      description: 'Hidden width of each layer''s feed-forward block (ACT: 3200).'
+    latent_dim:
+      type: int
+      default: 32
+      description: 'Size of the style latent z (ACT: 32).'
+    kl_weight:
+      type: float
+      default: 10.0
+      description: 'beta: weight of the KL term in the training loss (ACT: 10).'
+    dropout:
+      type: float
+      default: 0.1
+      description: 'Dropout in the transformer layers, training only (ACT: 0.1).'
+    goal_backbone:
+      type: Literal['shared', 'own']
+      default: shared
+      description: 'The goal frame''s ResNet-18: ''shared'' = the observation''s backbone and 1x1 projection
+        (a run started with --init-from an ''act'' run has a trained goal encoder from the first step);
+        ''own'' = a second ResNet-18 and projection (goal_encoder_weights), as the paper''s two encoders.'
+- kind: policy
   name: goal-diffusion
   module: cogrobot.policy.model
   class: GoalDiffusionPolicy
@@ -654,6 +780,51 @@ plugins:
       description: 'Training: fraction of the episode files held out (split by name with data.seed, as
         ''cogrobot data prepare'' splits) and scored by open-loop action error every train.eval_every
         steps; the normalisers are fitted on the rest. 0 = train on every episode.'
+    goal_encoder_weights:
+      type: str | None
+      default: null
+      description: Local safetensors file of torchvision resnet18 weights for the goal encoder; null =
+        random init. Never downloaded.
+    goal_horizon:
+      type: int
+      default: 32
+      description: 'n_max: training goals are frame t+n, n ~ U{1..n_max}, of the same episode. The default
+        is a 17-frame predicted clip at frame interval 2 (16 x 2 steps); a planner should pick goals this
+        far ahead.'
+    goal_flow:
+      type: Literal['none', 'channels', 'encoder']
+      default: none
+      description: 'Also see the plan''s predicted flow-video frame at the goal''s index: ''channels''
+        stacks it beside the goal as 3 more input channels of the goal encoder, ''encoder'' gives it a
+        ResNet-18 of its own (512 more condition features); ''none'' = goal image only. Needs goal_cache
+        (training) and a planner with a text-to-flow model (control).'
+    goal_source:
+      type: Literal['real', 'planner']
+      default: real
+      description: 'Training goals: ''real'' = the episode''s own frame t+n; ''planner'' = a frame the
+        planner predicted on the training episode (goal_cache): of the latest plan made at or before t,
+        the frame closest to t+n (or frame planner_goal_frame).'
+    goal_cache:
+      type: str | None
+      default: null
+      description: 'Training: goal cache folder from ''cogrobot policy goals'' (the planner''s predictions
+        on the training episodes); needed by goal_source ''planner'' and by goal_flow.'
+    real_goal_fraction:
+      type: float
+      default: 0.0
+      description: 'With goal_source ''planner'': fraction of training samples that get the real frame
+        t+n instead (drawn per sample and epoch).'
+    planner_goal_frame:
+      type: int | None
+      default: null
+      description: 'With goal_source ''planner'': always this frame index of the latest plan (negative
+        counts from the end; as ''cogrobot eval --goal-frame''); null = the frame closest to t+n.'
+    goal_augment:
+      type: float
+      default: 0.0
+      description: 'Training: strength of random goal-image augmentation (shift up to 8%, Gaussian blur
+        up to sigma 1.5 px, brightness/contrast/saturation +-20%, pixel noise up to std 0.05, all at strength
+        1); 0 = none.'
     n_obs_steps:
       type: int
       default: 2
@@ -725,51 +896,6 @@ plugins:
       description: 'Augmentation: the encoders see a crop of side round(ratio * image_size), at a random
         place per frame in training and in the centre at inference (Diffusion Policy''s random crop);
         1 = no crop.'
-    goal_encoder_weights:
-      type: str | None
-      default: null
-      description: Local safetensors file of torchvision resnet18 weights for the goal encoder; null =
-        random init. Never downloaded.
-    goal_horizon:
-      type: int
-      default: 32
-      description: 'n_max: training goals are frame t+n, n ~ U{1..n_max}, of the same episode. The default
-        is a 17-frame predicted clip at frame interval 2 (16 x 2 steps); a planner should pick goals this
-        far ahead.'
-    goal_flow:
-      type: Literal['none', 'channels', 'encoder']
-      default: none
-      description: 'Also see the plan''s predicted flow-video frame at the goal''s index: ''channels''
-        stacks it beside the goal as 3 more input channels of the goal encoder, ''encoder'' gives it a
-        ResNet-18 of its own (512 more condition features); ''none'' = goal image only. Needs goal_cache
-        (training) and a planner with a text-to-flow model (control).'
-    goal_source:
-      type: Literal['real', 'planner']
-      default: real
-      description: 'Training goals: ''real'' = the episode''s own frame t+n; ''planner'' = a frame the
-        planner predicted on the training episode (goal_cache): of the latest plan made at or before t,
-        the frame closest to t+n (or frame planner_goal_frame).'
-    goal_cache:
-      type: str | None
-      default: null
-      description: 'Training: goal cache folder from ''cogrobot policy goals'' (the planner''s predictions
-        on the training episodes); needed by goal_source ''planner'' and by goal_flow.'
-    real_goal_fraction:
-      type: float
-      default: 0.0
-      description: 'With goal_source ''planner'': fraction of training samples that get the real frame
-        t+n instead (drawn per sample and epoch).'
-    planner_goal_frame:
-      type: int | None
-      default: null
-      description: 'With goal_source ''planner'': always this frame index of the latest plan (negative
-        counts from the end; as ''cogrobot eval --goal-frame''); null = the frame closest to t+n.'
-    goal_augment:
-      type: float
-      default: 0.0
-      description: 'Training: strength of random goal-image augmentation (shift up to 8%, Gaussian blur
-        up to sigma 1.5 px, brightness/contrast/saturation +-20%, pixel noise up to std 0.05, all at strength
-        1); 0 = none.'
 - kind: policy
   name: rdt-small
   module: cogrobot.policy.rdt

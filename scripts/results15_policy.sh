@@ -2,8 +2,8 @@
 # Issue 15: a policy on data/demos/TASK (100 demos with geometry) trained until the held-out open-loop
 # action error stops improving (val_fraction 0.1, every 500 steps, patience 6), resumable.
 # Usage: [GOALS=CACHE] scripts/results15_policy.sh POLICY [TASK] [SEED]
-#   POLICY: diffusion-policy | goal-diffusion | act (ACT: no diffusion, so no prediction_type; ACT_CHUNK, default
-#   100 as ACT's paper, its chunk_size); TASK: transfer-cube | two-arm-lift | lift-bag | pull-box
+#   POLICY: diffusion-policy | goal-diffusion | act | goal-act (ACT, and ACT with a goal image: no diffusion, so no
+#   prediction_type; ACT_CHUNK, default 100 as ACT's paper, their chunk_size); TASK: transfer-cube | two-arm-lift | lift-bag | pull-box
 #   GOALS: a goal cache (cogrobot policy goals) to train goal-diffusion on planner goals; the run dir
 #   then ends in -planner. INIT: a policy run/model folder to start from (--init-from: fine-tuning, e.g. the
 #   real-goal run onto planner goals). TAG: the run dir's suffix (default -planner with GOALS, none without);
@@ -22,7 +22,7 @@ else
   dir=$dir${TAG-}
 fi
 case $p in
-  act) head=(--set policy.chunk_size=${ACT_CHUNK:-100}) ;;
+  act|goal-act) head=(--set policy.chunk_size=${ACT_CHUNK:-100}) ;;
   *) head=(--set policy.prediction_type=sample) ;;
 esac
 resume=""; ls $dir/train/policy/checkpoints/*/ >/dev/null 2>&1 && resume=--resume

@@ -263,3 +263,76 @@ def test_export_turns_a_checkpoint_into_a_run_the_policy_loads_from(episodes, tm
     bad = CliRunner().invoke(main, ["train", "export", str(tmp_path), "--out", str(tmp_path / "x")])
     assert bad.exit_code != 0 and "not a training checkpoint" in bad.output
     assert len(bad.output.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------------------------------ goal-act
+def build_goal(**overrides):
+    reg = get_registry()
+    torch.manual_seed(0)
+    params = {**reg.get("policy", "goal-act").test_params, **overrides}
+    policy = reg.build("policy", "goal-act", params, action_dim=DA, state_dim=DS)
+    ones = {"action": torch.ones(DA), "state": torch.ones(DS)}
+    policy.set_normalizer({f"{k}_{end}": v * sign for k, v in ones.items() for end, sign in (("min", -1), ("max", 1))})
+    return policy.eval()
+
+
+@pytest.mark.parametrize("backbone", ["shared", "own"])
+def test_goal_act_reads_its_goal_rejects_a_missing_one_and_round_trips(backbone, tmp_path):
+    policy = build_goal(goal_backbone=backbone)
+    assert policy.uses_goal and not policy.uses_goal_flow and policy.action_steps == 8
+    assert (policy.goal_backbone is None) == (backbone == "shared")
+    images, state, actions = inputs(policy)
+    goal = torch.rand(2, 3, 48, 48, generator=torch.Generator().manual_seed(3))  # another size: resized
+    first = policy.predict(images, state, goal)
+    assert first.shape == (2, 8, DA) and torch.isfinite(first).all()
+    torch.testing.assert_close(policy.predict(images, state, goal), first, rtol=0, atol=0)
+    assert not torch.allclose(policy.predict(images, state, 1 - goal), first)  # the goal matters
+    with pytest.raises(ValueError, match="policy 'goal-act' needs a goal image"):
+        policy.predict(images, state)
+    with pytest.raises(ValueError, match=r"goal must be \(2, 3, H, W\), got \(1, 3, 48, 48\)"):
+        policy.predict(images, state, goal[:1])
+    loss = policy.train().loss(PolicyBatch(images=images, state=state, actions=actions, goal=goal))
+    loss.backward()
+    assert torch.isfinite(loss) and policy.goal_embed.weight.grad.abs().sum() > 0  # the goal tokens train
+    checkpoint.save(policy.eval(), tmp_path / "model")
+    back = checkpoint.load(tmp_path / "model", get_registry()).eval()
+    assert back.name == "goal-act" and back.config == policy.config
+    torch.testing.assert_close(back.predict(images, state, goal), first)
+
+
+def test_goal_act_config_names_what_it_cannot_do():
+    cls = get_registry().get("policy", "goal-act")
+    with pytest.raises(ConfigError, match="field 'goal_flow'.*'none'"):
+        cls.parse_config({"goal_flow": "channels"})
+    with pytest.raises(ConfigError, match="field 'goal_cache'.*goal_source 'planner' needs goal_cache"):
+        cls.parse_config({"goal_source": "planner"})
+    with pytest.raises(ConfigError, match="field 'goal_backbone'"):
+        cls.parse_config({"goal_backbone": "twin"})
+    with pytest.raises(ConfigError, match="has no field 'goal_backbone'"):
+        get_registry().get("policy", "act").parse_config({"goal_backbone": "own"})
+
+
+def test_goal_act_trains_from_an_act_run_and_evaluates_with_oracle_goals(episodes, tmp_path, tiny):
+    """--init-from an act run: every act tensor loads (the shared backbone is trained from the first step), only
+    the goal embedding is new; then train on the episode's own future frames and run closed loop with oracle goals."""
+    act_run, run = tmp_path / "act", tmp_path / "goal"
+    args = ["train", "policy", "--episodes", str(episodes), "--steps", "2"]
+    result = CliRunner().invoke(
+        main, [*args, "--run-dir", str(act_run), *tiny.args("train.warmup_steps=0", policy="act")]
+    )
+    assert result.exit_code == 0, result.output
+    sets = tiny.args("train.warmup_steps=0", policy="goal-act")
+    result = CliRunner().invoke(
+        main, [*args, "--run-dir", str(run), "--init-from", str(act_run / "train" / "policy" / "model"), *sets]
+    )
+    assert result.exit_code == 0, result.output
+    act_tensors = len(checkpoint.load(act_run / "train" / "policy" / "model", get_registry()).state_dict())
+    assert f"{act_tensors}/{act_tensors + 1} " in result.output, result.output  # + goal_embed.weight
+    ev = ["eval", "--sim", "aloha", "--task", "transfer-cube", "--policy", str(run), "--seeds", "1", "--runs", "1"]
+    ev += ["--max-steps", "4", "--set", "image_size=32", "--animations", "0"]
+    result = CliRunner().invoke(main, ev)
+    assert result.exit_code != 0 and "policy 'goal-act' is goal-conditioned: give --planner" in result.output
+    result = CliRunner().invoke(main, [*ev, "--planner", "oracle", "--out", str(tmp_path / "eval")])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    assert summary["policy_type"] == "goal-act" and summary["episodes_detail"][0]["steps"] == 4, summary

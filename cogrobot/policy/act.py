@@ -19,6 +19,10 @@ by the shared min/max normalisers (ACT standardises by mean and std); the L1 is 
 Deployment runs either :class:`cogrobot.policy.control.TemporalEnsemble` (ACT's temporal ensembling, the
 default: ``temporal_ensemble``) or plain receding horizon (``n_action_steps``), see ``cogrobot eval
 --temporal-ensemble``. The paper's settings are in docs/policy.md; the defaults here are small, for a CPU.
+
+``goal-act`` (:class:`GoalACTPolicy`) is ACT with a goal image, CogRobot's pi(a | o_t, o_goal) with ACT's long
+chunks: the goal frame's h*w feature-map tokens (the shared backbone, or one of its own: ``goal_backbone``) join
+the encoder's input with the same 2-D positions plus a learned goal embedding, (B, 2 + 2*h*w, d).
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from torch import nn
 from cogrobot.core import GoalPolicy, PolicyBatch
 from cogrobot.nn import sincos
 from cogrobot.policy.encoders import FEATURE_DIM, ResNet18Encoder
-from cogrobot.policy.model import PolicyConfig, check_finite, resize_square
+from cogrobot.policy.model import GoalConfig, PolicyConfig, check_finite, resize_square
 from cogrobot.policy.normalize import MinMaxNormalizer, fit_action_state
 
 
@@ -101,6 +105,20 @@ class ACTConfig(PolicyConfig):
         return v
 
 
+class GoalACTConfig(ACTConfig, GoalConfig):
+    """ACT's fields and the goal fields (goal_horizon, goal_source, goal_cache, goal_augment, ...)."""
+
+    goal_flow: Literal["none"] = Field(
+        "none", description="goal-act sees the goal image only (the predicted flow frame is goal-diffusion's)."
+    )
+    goal_backbone: Literal["shared", "own"] = Field(
+        "shared",
+        description="The goal frame's ResNet-18: 'shared' = the observation's backbone and 1x1 projection (a run "
+        "started with --init-from an 'act' run has a trained goal encoder from the first step); 'own' = a second "
+        "ResNet-18 and projection (goal_encoder_weights), as the paper's two encoders.",
+    )
+
+
 # ---------------------------------------------------------------------------------------- transformer
 class _Block(nn.Module):
     """Post-norm residual wrappers and the feed-forward block shared by the encoder and decoder layers."""
@@ -159,6 +177,7 @@ class ACTPolicy(GoalPolicy):
 
     name = "act"
     Config = ACTConfig
+    with_goal = False
     test_params = {
         "image_size": 32,
         "chunk_size": 8,
@@ -193,6 +212,14 @@ class ACTPolicy(GoalPolicy):
         self.vae_encoder = nn.ModuleList(EncoderLayer(*layer) for _ in range(cfg.vae_enc_layers))
         self.latent_out = nn.Linear(d, 2 * cfg.latent_dim)
         self.register_buffer("vae_pos", sincos(torch.arange(k + 2), d)[None], persistent=False)  # from the config
+        # the goal (goal-act): its feature-map tokens join the encoder's, marked by a learned embedding
+        if self.with_goal:
+            own = cfg.goal_backbone == "own"
+            self.goal_backbone = (
+                ResNet18Encoder(cfg.encoder_norm, cfg.goal_encoder_weights, "goal_encoder_weights") if own else None
+            )
+            self.goal_proj = nn.Conv2d(FEATURE_DIM, d, kernel_size=1) if own else None
+            self.goal_embed = nn.Embedding(1, d)
         self.action_norm = MinMaxNormalizer(action_dim)
         self.state_norm = MinMaxNormalizer(state_dim)
         for block in (*self.encoder, *self.decoder, *self.vae_encoder):  # DETR's initialisation of its transformer
@@ -202,7 +229,7 @@ class ACTPolicy(GoalPolicy):
 
     @property
     def uses_goal(self) -> bool:
-        return False
+        return self.with_goal
 
     @property
     def obs_steps(self) -> int:
@@ -231,6 +258,16 @@ class ACTPolicy(GoalPolicy):
             raise ValueError(f"state must be ({b}, 1, {self.state_dim}), got {tuple(state.shape)}")
         return resize_square(images[:, 0], self.config.image_size), self.state_norm.normalize(state[:, 0])
 
+    def _goal_frames(self, goal: torch.Tensor | None, b: int) -> torch.Tensor | None:
+        """goal (B, 3, H, W) -> (B, 3, S, S) for goal-act (a one-line error when missing or misshaped); None for act."""
+        if not self.with_goal:
+            return None
+        if goal is None:
+            raise ValueError(f"policy '{self.name}' needs a goal image (B, 3, H, W), got None")
+        if goal.ndim != 4 or goal.shape[:2] != (b, 3):
+            raise ValueError(f"goal must be ({b}, 3, H, W), got {tuple(goal.shape)}")
+        return resize_square(goal, self.config.image_size)
+
     def _check_actions(self, actions: torch.Tensor) -> None:
         k = self.config.chunk_size
         if actions.ndim != 3 or actions.shape[1:] != (k, self.action_dim):
@@ -253,14 +290,27 @@ class ACTPolicy(GoalPolicy):
         mu, logvar = self.latent_out(tokens[:, 0]).chunk(2, dim=-1)
         return mu, logvar
 
-    def decode(self, frames: torch.Tensor, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """The policy: frames (B, 3, S, S), normalised state (B, Ds), z (B, L) -> normalised chunk (B, k, Da)."""
-        fmap = self.input_proj(self.backbone.feature_map(frames))  # (B, d, h, w)
-        b, d, h, w = fmap.shape
-        tokens = torch.cat(
-            [self.latent_proj(z)[:, None], self.state_proj(state)[:, None], fmap.flatten(2).transpose(1, 2)], dim=1
-        )  # (B, 2 + h*w, d)
-        pos = torch.cat([self.token_pos.weight, image_positions(h, w, d, fmap.device).to(fmap.dtype)])[None]
+    def decode(
+        self, frames: torch.Tensor, state: torch.Tensor, z: torch.Tensor, goal: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The policy: frames (B, 3, S, S), normalised state (B, Ds), z (B, L) [, goal-act's goal frames
+        (B, 3, S, S)] -> normalised chunk (B, k, Da)."""
+        b = frames.shape[0]
+        if goal is not None and self.goal_backbone is None:  # one backbone pass over frames and goals
+            both = self.input_proj(self.backbone.feature_map(torch.cat([frames, goal])))
+            fmap, gmap = both[:b], both[b:]
+        else:
+            fmap = self.input_proj(self.backbone.feature_map(frames))  # (B, d, h, w)
+            gmap = None if goal is None else self.goal_proj(self.goal_backbone.feature_map(goal))
+        _, d, h, w = fmap.shape
+        grid = image_positions(h, w, d, fmap.device).to(fmap.dtype)
+        parts = [self.latent_proj(z)[:, None], self.state_proj(state)[:, None], fmap.flatten(2).transpose(1, 2)]
+        pos = [self.token_pos.weight, grid]
+        if gmap is not None:  # + the goal's h*w tokens: the same 2-D positions plus the goal embedding
+            parts.append(gmap.flatten(2).transpose(1, 2))
+            pos.append(grid + self.goal_embed.weight)
+        tokens = torch.cat(parts, dim=1)  # (B, 2 + h*w [+ h*w], d)
+        pos = torch.cat(pos)[None]
         for layer in self.encoder:
             tokens = layer(tokens, pos)
         query_pos = self.queries.weight[None]  # (1, k, d)
@@ -274,13 +324,14 @@ class ACTPolicy(GoalPolicy):
         """``l1`` (reconstruction, normalised units), ``kl`` (summed over z, mean over the batch) and
         ``loss`` = l1 + kl_weight * kl, with z drawn from the posterior by the reparameterisation."""
         frames, state = self._checked(batch.images, batch.state)
+        goal = self._goal_frames(batch.goal, frames.shape[0])
         self._check_actions(batch.actions)
         actions = self.action_norm.normalize(batch.actions)
         mu, logvar = self.posterior(state, actions)
         rng_device = mu.device if generator is None else generator.device
         eps = torch.randn(mu.shape, generator=generator, device=rng_device, dtype=mu.dtype).to(mu.device)
         z = mu + torch.exp(0.5 * logvar) * eps
-        l1 = (self.decode(frames, state, z) - actions).abs().mean()
+        l1 = (self.decode(frames, state, z, goal) - actions).abs().mean()
         kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()
         return {"l1": l1, "kl": kl, "loss": l1 + self.config.kl_weight * kl}
 
@@ -299,15 +350,27 @@ class ACTPolicy(GoalPolicy):
         points: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """(B, 1, 3, H, W), (B, 1, Ds) -> (B, k, Da) with z = 0 and no dropout (in train mode too): deterministic,
-        the CVAE encoder unused; goal, goal_flow, points and generator are ignored. Raises NonFiniteActionError
-        on NaN/inf."""
+        """(B, 1, 3, H, W), (B, 1, Ds) [, goal-act's goal (B, 3, H, W)] -> (B, k, Da) with z = 0 and no dropout
+        (in train mode too): deterministic, the CVAE encoder unused; goal_flow, points and generator are ignored
+        (and act ignores the goal). Raises NonFiniteActionError on NaN/inf."""
         frames, s = self._checked(images, state)
+        goal_frames = self._goal_frames(goal, frames.shape[0])
         z = torch.zeros(frames.shape[0], self.config.latent_dim, device=frames.device, dtype=frames.dtype)
         was_training = self.training
         self.eval()
         try:
-            chunk = self.decode(frames, s, z)
+            chunk = self.decode(frames, s, z, goal_frames)
         finally:
             self.train(was_training)
-        return check_finite(self.name, self.action_norm.unnormalize(chunk), (images, state))
+        return check_finite(self.name, self.action_norm.unnormalize(chunk), (images, state, goal))
+
+
+class GoalACTPolicy(ACTPolicy):
+    """ACT with a goal image (``goal-act``): the goal frame's feature-map tokens join the transformer encoder's
+    input, so the policy is pi(a_t:t+k | o_t, s_t, o_goal) with ACT's long chunks and temporal ensembling. Trained
+    on frame t+n, n ~ U{1..goal_horizon} (or planner goals, goal_source), as goal-diffusion; the CVAE encoder is
+    unchanged (the style latent still reads only state and actions)."""
+
+    name = "goal-act"
+    Config = GoalACTConfig
+    with_goal = True

@@ -171,7 +171,12 @@ class DiffusionPolicyConfig(DiffusionHeadConfig):
     )
 
 
-class GoalDiffusionConfig(DiffusionPolicyConfig):
+class GoalConfig(PolicyConfig):
+    """The goal fields every goal-conditioned policy shares (``goal-diffusion``, ``goal-act``): which frames train as
+    goals (read by :mod:`cogrobot.policy.data`, :class:`cogrobot.policy.data.GoalSource`) and the goal encoder's
+    weights, and whether the goal comes with the plan's flow frame (``goal_flow``; a policy that cannot see it
+    narrows the field to 'none')."""
+
     goal_encoder_weights: str | None = Field(
         None,
         description="Local safetensors file of torchvision resnet18 "
@@ -231,6 +236,10 @@ class GoalDiffusionConfig(DiffusionPolicyConfig):
             need = "goal_source 'planner'" if source == "planner" else f"goal_flow '{flow}'"
             raise ValueError(f"{need} needs goal_cache (a folder from 'cogrobot policy goals')")
         return v
+
+
+class GoalDiffusionConfig(DiffusionPolicyConfig, GoalConfig):
+    """Config of the goal-conditioned diffusion policy: the baseline's fields and the goal fields."""
 
 
 #: Small network for tests and contract tests (16x16 frames, two-level U-Net, 2 DDIM steps).
