@@ -49,10 +49,11 @@ def test_a_model_trained_on_another_flow_scale_is_scored_in_pixels():
     flow = torch.randn(4, 2, 8, 8, generator=torch.Generator().manual_seed(0)).clamp(-1.5, 1.5)
     gt = flow_to_video_tensor(flow, 2.0)[None]  # the same motion, drawn on each scale
     pred = flow_to_video_tensor(flow, 4.0)[None]
-    norm, mag = prediction_units(trained, data)
-    assert (norm.max_mag, mag) == (4.0, 4.0)
-    right, zero = clip_epe(data, pred, gt, 2.0, norm, mag)
+    units = prediction_units(trained, data)
+    assert (units.normalizer.max_mag, units.mag(2.0)) == (4.0, 4.0)
+    right, zero = clip_epe(data, pred, gt, 2.0, units.normalizer, units.mag(2.0))
     wrong, _ = clip_epe(data, pred, gt, 2.0)  # read in the data's units: half the motion
     assert right < 0.05 < 0.3 < wrong and zero > 0.5
     clipwise = FlowNormalizer("clip", 2.0, 0.5, "cogrobot")  # per-clip scales follow the clip
-    assert prediction_units(trained, clipwise) == (clipwise, None)
+    clip_units = prediction_units(trained, clipwise)
+    assert clip_units.normalizer is clipwise and clip_units.mag(3.0) == 3.0

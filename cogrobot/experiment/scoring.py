@@ -11,6 +11,7 @@ scores its own.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,8 +37,20 @@ def _data_normalizer(models, data_dir) -> FlowNormalizer:
     return norm
 
 
-def prediction_units(trained: dict, data: FlowNormalizer) -> tuple[FlowNormalizer, float | None]:
-    """How a model's generated flow videos decode to pixels: (normaliser, max_mag, None = the clip's own).
+@dataclass(frozen=True)
+class PredictionUnits:
+    """How a model's generated flow videos decode to pixels: its normaliser and the max_mag to decode with."""
+
+    normalizer: FlowNormalizer
+    max_mag: float | None  # None: each clip's own
+
+    def mag(self, clip_mag: float) -> float:
+        """The max_mag a generated flow video of a clip whose data max_mag is ``clip_mag`` decodes with."""
+        return clip_mag if self.max_mag is None else self.max_mag
+
+
+def prediction_units(trained: dict, data: FlowNormalizer) -> PredictionUnits:
+    """How a model's generated flow videos decode to pixels.
 
     ``trained`` is the normaliser of the model's training data (``models.normalizer``). When both it and the
     scored data draw flow on one scale for the whole dataset, the model's output is read on its own scale, so a
@@ -46,8 +59,8 @@ def prediction_units(trained: dict, data: FlowNormalizer) -> tuple[FlowNormalize
     """
     own = FlowNormalizer.from_dict(trained, "the run's training data")
     if own.mode == "dataset" and data.mode == "dataset":
-        return own, own.max_mag
-    return data, None
+        return PredictionUnits(own, own.max_mag)
+    return PredictionUnits(data, None)
 
 
 def _show_history(planner, item: dict) -> None:
@@ -93,7 +106,7 @@ def score_video_run(
         raise ConfigError(f"{run.root}: no video model (train/flow-to-video or train/sft) to score")
     planner = planner_of(models, steps=steps, sampling=sampling)
     norm = _data_normalizer(models, data_dir)
-    own, own_mag = prediction_units(models.normalizer, norm)
+    units = prediction_units(models.normalizer, norm)
     evaluator = VideoEvaluator(eval_config)
     keep = {k: [] for k in ("ids", "text", "gt", "gt_flow", "gen_flow", "pred")}
     picked = evenly_spaced(len(val), clips)
@@ -108,7 +121,7 @@ def score_video_run(
         flow_gt = norm.decode(gt_flow, mag)[None]
         flow_pred = flow_raw = None
         if plan.flow_video is not None:  # with compositing: zero where the plan keeps frame 0
-            pmag = mag if own_mag is None else own_mag
+            own, pmag = units.normalizer, units.mag(mag)
             flow_pred = own.decode(planner.static_flow(plan.flow_video), pmag)[None]
             flow_raw = own.decode(plan.flow_video, pmag)[None] if planner.static_px > 0 else None
         cid = f"{item['episode']}@{item['start']}"
@@ -168,7 +181,7 @@ def score_flow_run(
     if len(ds) == 0:
         raise DataError(f"{data_dir}: split '{split}' has no clips")
     norm = _data_normalizer(models, data_dir)
-    own, own_mag = prediction_units(models.normalizer, norm)
+    units = prediction_units(models.normalizer, norm)
     picked = evenly_spaced(len(ds), clips) if clips else list(range(len(ds)))
     shown = {picked[j] for j in evenly_spaced(len(picked), preview_clips)} if preview_clips else set()
     panels = []
@@ -178,7 +191,7 @@ def score_flow_run(
         tokens, mask = encoder.encode([it["instruction"]])
         video = sample_clip(gen, it, tokens, mask, seed=seed + i, steps=steps)  # one noise seed per clip
         mag, gt_video = float(it["flow_max_mag"]), it["flow_video"][None]
-        e, z = clip_epe(norm, video, gt_video, mag, own, mag if own_mag is None else own_mag)
+        e, z = clip_epe(norm, video, gt_video, mag, units.normalizer, units.mag(mag))
         epe.append(e)
         zero.append(z)
         with torch.no_grad():  # the autoencoder's own error on this flow video: no generator gets below it
