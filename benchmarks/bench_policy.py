@@ -19,7 +19,8 @@ To 2, chunk 16, 10 DDIM steps):
             speed-up; ``data`` the step (for-loop AdamW) fed by PolicyDataset + collate
 - numerics: max |new - base| of one chunk predicted from the same weights, inputs and noise
 
-Policies the baseline commit does not have (``NEW_POLICIES``, row -> policy: ``act``, ``rdt-small`` with three
+Policies the baseline commit does not have (``NEW_POLICIES``, row -> policy: ``act``, ``goal-act`` (given a
+random goal frame), ``rdt-small`` with three
 camera views as RDT sees them, ``NEW_PARAMS``; ``dp3`` and ``dp3-color``, DP3 with its ``color`` switch off
 and on, ``ROW_PARAMS``) are measured in this tree only, each beside ``diffusion-policy`` in the same worker
 process (``REFERENCE``), and reported as ratios to it:
@@ -69,7 +70,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BASELINE = "74aef6604e19f3890c326c68ee252700eb2c9f9b"
 POLICIES = ("goal-diffusion", "diffusion-policy")
 #: Measured in this tree only (the baseline has none of them), beside REFERENCE in the same worker: row -> policy.
-NEW_POLICIES = {"act": "act", "rdt-small": "rdt-small", "dp3": "dp3", "dp3-color": "dp3"}
+NEW_POLICIES = {"act": "act", "goal-act": "goal-act", "rdt-small": "rdt-small", "dp3": "dp3", "dp3-color": "dp3"}
 #: Their configs beside the defaults: rdt-small sees the main camera and two more (RDT's three views).
 NEW_PARAMS = {"rdt-small": {"extra_views": ["top", "left_wrist"]}}
 #: A box (world metres) holding every pixel of synthetic_geometry's scene at any image size: all of them are points.
@@ -224,7 +225,8 @@ def camera_stream(policy, steps: int, quick: bool):
 
 def bench_any(name: str, params: dict, args, device) -> dict:
     """Chunk latency, default-controller steps/s, Trainer-step samples/s and per-step observation prep of any
-    policy without a goal: a multi-view policy gets random frames of its ``extra_views`` too, one that reads it
+    policy: a goal-conditioned one gets a random goal frame, a multi-view policy gets random frames of its
+    ``extra_views`` too, one that reads it
     the instruction, a point-cloud policy the clouds and cameras of :func:`camera_stream`."""
     import numpy as np
     import torch
@@ -257,6 +259,10 @@ def bench_any(name: str, params: dict, args, device) -> dict:
     text = [INSTRUCTION] if policy.uses_instruction else None
     if text:
         extra["instruction"] = text
+    goal = torch.rand(1, 3, s, s, generator=g).to(device) if policy.uses_goal else None
+    if goal is not None:
+        extra["goal"] = goal
+    goal_frame = frames[-1] if policy.uses_goal else None  # the controller's goal: a (H, W, 3) uint8 frame
     for _ in range(3):  # warm-up (a diffusion policy traces its denoiser at its third chunk)
         policy.predict(images, state, **extra)
     chunk = timed(lambda: policy.predict(images, state, **extra), args.repeats, sync, warmup=0)
@@ -268,11 +274,11 @@ def bench_any(name: str, params: dict, args, device) -> dict:
         return Observation(frames[i], np.zeros(14, np.float32), camera=cameras[i], views=views)
 
     ctrl.reset(0, INSTRUCTION)  # a policy that does not read the instruction ignores it
-    ctrl.act(observation(0))  # warm-up
+    ctrl.act(observation(0), goal_frame)  # warm-up
     ctrl.reset(0, INSTRUCTION)
     t0 = time.perf_counter()
     for i in range(n):
-        ctrl.act(observation(i))
+        ctrl.act(observation(i), goal_frame)
     sync()
     control_rate = n / (time.perf_counter() - t0)
     chunks_per_step = ctrl.predictions / n
@@ -302,6 +308,7 @@ def bench_any(name: str, params: dict, args, device) -> dict:
         views=torch.rand(b, to, nv, 3, s, s, device=device) if nv else None,
         instruction=text * b if text else None,
         points=windows[:b].to(device) if policy.uses_point_cloud else None,
+        goal=torch.rand(b, 3, s, s, device=device) if policy.uses_goal else None,
     )
 
     def train_step():
