@@ -133,16 +133,37 @@ def test_success_needs_the_lift_and_both_grippers(sim):
     assert not sim.success() and not sim.holding("left")
 
 
-def test_pull_box_success_is_the_box_moved_towards_the_robot():
+def _place_rope(s, x: float) -> None:
+    """Lay pull-box's rope straight along y at height of the box's lower half, its centre line at world x."""
+    m = s.model
+    rope = m.jnt_qposadr[m.joint("rope").id]
+    half = scene.ROPE_LENGTH / 2 - scene.KNOB
+    s.data.qpos[rope : rope + 7] = [x, s.data.qpos[s._free + 1] + half, scene.TABLE_TOP + scene.KNOB, 1, 0, 0, 0]
+    for k in range(scene.ROPE_SEGMENTS):
+        adr = m.jnt_qposadr[m.joint(f"rope/seg{k}").id]
+        s.data.qpos[adr : adr + 4] = [1, 0, 0, 0]
+
+
+def test_pull_box_success_is_the_box_moved_towards_the_robot_by_the_rope_behind_it():
     s = RealmanSim({"task": "pull-box", "render": False})
     try:
         s.reset(0)
-        assert not s.success()
-        x0 = s.data.qpos[s._free]
-        for dx, solved in ((0.5, False), (-0.5, False), (-1.2, True)):  # away, not far enough, far enough
-            s.data.qpos[s._free] = x0 + dx * PULL_DISTANCE
+        assert not s.success() and not s.rope_behind_box()  # the rope starts in front of the box
+        f, x0 = s._free, s.data.qpos[s._free]
+        s.data.qpos[f + 3 : f + 7] = [1, 0, 0, 0]  # square to the rope
+        touching = scene.BOX[0] + scene.ROPE_RADIUS * 0.5  # the rope's axis this far from the box's centre
+        for dx, rope_at, solved in (
+            (0.5, +1, False),  # away from the robot
+            (-0.5, +1, False),  # not far enough
+            (-1.2, +1, True),  # far enough, the rope behind the box
+            (-1.2, None, False),  # far enough, the rope nowhere near: pushed or dragged, not pulled
+            (-1.2, -1, False),  # far enough, the rope touching its front face
+        ):
+            s.data.qpos[f] = x0 + dx * PULL_DISTANCE
+            _place_rope(s, s.data.qpos[f] + (rope_at * touching if rope_at else -0.3))
             mujoco.mj_forward(s.model, s.data)
-            assert s.success() is solved, dx
+            assert s.success() is solved, (dx, rope_at)
+            assert s.rope_behind_box() is (rope_at == 1), (dx, rope_at)
     finally:
         s.close()
 

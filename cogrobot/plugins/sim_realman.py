@@ -15,8 +15,10 @@ Tasks (initial states drawn from ``seed``; the ranges are the ``*_RANGE`` consta
   more than ``LIFT_HEIGHT`` above the table and both fingers of each gripper touch it.
 - ``pull-box``: a box (10 x 16 x 10 cm, 0.5 kg) and, between it and the robot, a 55 cm rope (12 capsules
   of 4 cm on ball joints, 18 mm thick, a 36 mm ball at each end). Success: the box has moved
-  ``PULL_DISTANCE`` towards the robot (along -x) from where it settled after the reset and stands upright
-  (``BOX_UPRIGHT``: tipped over its front edge, its centre moves 10 cm towards the robot unpulled).
+  ``PULL_DISTANCE`` towards the robot (along -x) from where it settled after the reset, stands upright
+  (``BOX_UPRIGHT``: tipped over its front edge, its centre moves 10 cm towards the robot unpulled) and the rope
+  is doing the pulling: it touches the box on the box's far half (``rope_behind_box``), so a box pushed or
+  dragged by the grippers alone is no success.
 """
 
 from __future__ import annotations
@@ -91,6 +93,7 @@ class RealmanSim(MujocoArms, Simulator):
         self._object_body = m.body(obj).id
         self._object_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == self._object_body}
         self._free = m.jnt_qposadr[m.joint(obj).id]
+        self._rope_geoms = {g for g in range(m.ngeom) if m.body(int(m.geom_bodyid[g])).name.startswith("rope/")}
         self._renderer = self._open_renderer()
         self.failure: str | None = None
         self._steps = 0
@@ -137,7 +140,8 @@ class RealmanSim(MujocoArms, Simulator):
         if self.config.task == "lift-bag":
             bottom = float(pos[2] - np.abs(rot[2]) @ scene.BAG) - scene.TABLE_TOP  # the body's lowest corner
             return bottom > LIFT_HEIGHT and all(self.holding(side) for side in scene.SIDES)
-        return self._start_x - float(pos[0]) > PULL_DISTANCE and float(rot[2, 2]) > BOX_UPRIGHT
+        pulled = self._start_x - float(pos[0]) > PULL_DISTANCE and float(rot[2, 2]) > BOX_UPRIGHT
+        return pulled and self.rope_behind_box()
 
     def expert(self):
         from cogrobot.sim.realman_experts import EXPERTS
@@ -154,6 +158,16 @@ class RealmanSim(MujocoArms, Simulator):
                 if f in self._finger_geoms[side] and o in self._object_geoms:
                     touched.add(int(f))
         return touched == self._finger_geoms[side]
+
+    def rope_behind_box(self) -> bool:
+        """pull-box: a rope geom touches the box at a point on the box's far half (box frame x > 0, the side
+        away from the robot): the rope lies behind the box, where pulling it moves the box."""
+        pos, rot = self.data.xpos[self._object_body], self.data.xmat[self._object_body].reshape(3, 3)
+        for con in self.data.contact[: self.data.ncon]:
+            pair = {int(con.geom1), int(con.geom2)}
+            if pair & self._rope_geoms and pair & self._object_geoms and float((con.pos - pos) @ rot[:, 0]) > 0:
+                return True
+        return False
 
     def _command(self, action: np.ndarray) -> None:
         parts = self.layout.split(action)
