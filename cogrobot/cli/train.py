@@ -102,7 +102,7 @@ for _task in TASKS:
 @click.option("--strict", is_flag=True, help="Stop at the first bad episode file instead of skipping it.")
 @_run_options
 def policy(config, episodes, strict, run_dir, resume, init_from, steps):
-    """Train the run's policy (--policy: goal-diffusion, diffusion-policy, dp3, act, goal-act, ...) on demonstration episodes.
+    """Train the run's policy (--policy: goal-diffusion, diffusion-policy, dp3, act, goal-act, ...) on episodes.
 
     Bad episode files are skipped and listed, as 'cogrobot data prepare' does (--strict stops instead)."""
     from cogrobot.policy.train import TASK, train_policy
