@@ -27,11 +27,11 @@ from cogrobot.registry import get_registry
 DA, DS = 6, 5
 
 
-def build(action_dim=DA, state_dim=DS, **overrides):
+def build(action_dim=DA, state_dim=DS, name="act", **overrides):
     reg = get_registry()
     torch.manual_seed(0)
-    params = {**reg.get("policy", "act").test_params, **overrides}
-    policy = reg.build("policy", "act", params, action_dim=action_dim, state_dim=state_dim)
+    params = {**reg.get("policy", name).test_params, **overrides}
+    policy = reg.build("policy", name, params, action_dim=action_dim, state_dim=state_dim)
     policy.set_normalizer(
         {
             "action_min": -torch.ones(action_dim),
@@ -266,19 +266,9 @@ def test_export_turns_a_checkpoint_into_a_run_the_policy_loads_from(episodes, tm
 
 
 # ------------------------------------------------------------------------------------------ goal-act
-def build_goal(**overrides):
-    reg = get_registry()
-    torch.manual_seed(0)
-    params = {**reg.get("policy", "goal-act").test_params, **overrides}
-    policy = reg.build("policy", "goal-act", params, action_dim=DA, state_dim=DS)
-    ones = {"action": torch.ones(DA), "state": torch.ones(DS)}
-    policy.set_normalizer({f"{k}_{end}": v * sign for k, v in ones.items() for end, sign in (("min", -1), ("max", 1))})
-    return policy.eval()
-
-
 @pytest.mark.parametrize("backbone", ["shared", "own"])
 def test_goal_act_reads_its_goal_rejects_a_missing_one_and_round_trips(backbone, tmp_path):
-    policy = build_goal(goal_backbone=backbone)
+    policy = build(name="goal-act", goal_backbone=backbone)
     assert policy.uses_goal and not policy.uses_goal_flow and policy.action_steps == 8
     assert (policy.goal_backbone is None) == (backbone == "shared")
     images, state, actions = inputs(policy)

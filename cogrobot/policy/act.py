@@ -36,7 +36,7 @@ from torch import nn
 from cogrobot.core import GoalPolicy, PolicyBatch
 from cogrobot.nn import sincos
 from cogrobot.policy.encoders import FEATURE_DIM, ResNet18Encoder
-from cogrobot.policy.model import GoalConfig, PolicyConfig, check_finite, resize_square
+from cogrobot.policy.model import GoalConfig, PolicyConfig, check_finite, check_goal, resize_square
 from cogrobot.policy.normalize import MinMaxNormalizer, fit_action_state
 
 
@@ -262,10 +262,7 @@ class ACTPolicy(GoalPolicy):
         """goal (B, 3, H, W) -> (B, 3, S, S) for goal-act (a one-line error when missing or misshaped); None for act."""
         if not self.with_goal:
             return None
-        if goal is None:
-            raise ValueError(f"policy '{self.name}' needs a goal image (B, 3, H, W), got None")
-        if goal.ndim != 4 or goal.shape[:2] != (b, 3):
-            raise ValueError(f"goal must be ({b}, 3, H, W), got {tuple(goal.shape)}")
+        check_goal(self.name, goal, b)
         return resize_square(goal, self.config.image_size)
 
     def _check_actions(self, actions: torch.Tensor) -> None:

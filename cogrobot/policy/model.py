@@ -60,6 +60,14 @@ def check_finite(name: str, actions: torch.Tensor, inputs: tuple[torch.Tensor | 
     )
 
 
+def check_goal(name: str, goal: torch.Tensor | None, b: int) -> None:
+    """A one-line error unless ``goal`` is a (b, 3, H, W) goal image batch for policy ``name``."""
+    if goal is None:
+        raise ValueError(f"policy '{name}' needs a goal image (B, 3, H, W), got None")
+    if goal.ndim != 4 or goal.shape[:2] != (b, 3):
+        raise ValueError(f"goal must be ({b}, 3, H, W), got {tuple(goal.shape)}")
+
+
 class PolicyConfig(ComponentConfig):
     """What ``cogrobot train policy`` reads from every policy's config (:mod:`cogrobot.policy.train`)."""
 
@@ -468,10 +476,7 @@ class GoalDiffusionPolicy(ActionDiffusionPolicy):
         feats = self.obs_encoder(self._frames(images.flatten(0, 1), augment, generator)).view(b, -1)  # (B, To*512)
         parts = [feats, self.state_norm.normalize(state).flatten(1)]  # + (B, To*Ds)
         if self.with_goal:
-            if goal is None:
-                raise ValueError(f"policy '{self.name}' needs a goal image (B, 3, H, W), got None")
-            if goal.ndim != 4 or goal.shape[0] != b or goal.shape[1] != 3:
-                raise ValueError(f"goal must be ({b}, 3, H, W), got {tuple(goal.shape)}")
+            check_goal(self.name, goal, b)
             mode = self.config.goal_flow
             if mode != "none" and (goal_flow is None or goal_flow.shape[:2] != (b, 3) or goal_flow.ndim != 4):
                 got = None if goal_flow is None else tuple(goal_flow.shape)

@@ -388,8 +388,9 @@ class Trainer:
             "samples_per_s": (step - first_step) * cfg.batch_size / max(seconds, 1e-9),
         }
         best = self.val["best_step"] is not None and cfg.export == "best"
-        if self.val["best_step"] is not None:  # export 'best': the best-scoring weights, exported when they scored
+        if self.val["best_step"] is not None:
             summary["validation"] = {"metric": task.validation.metric, "export": cfg.export, **self.val}
+        if best:  # the best-scoring weights, exported when they scored
             summary["model_dir"] = str(self.dir.model)
         if self.is_main:
             if not best:
