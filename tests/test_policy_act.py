@@ -258,11 +258,36 @@ def test_export_turns_a_checkpoint_into_a_run_the_policy_loads_from(episodes, tm
     ema = load_file(str(run / "train" / "policy" / "checkpoints" / "step-00000003" / "ema.safetensors"))
     loaded = checkpoint.load(model, get_registry()).state_dict()
     assert ema.keys() <= loaded.keys() and all(torch.equal(ema[k], loaded[k]) for k in ema)
+    assert sorted(p.name for p in (out / "train").iterdir()) == ["policy"]  # no temporary folder left
     again = CliRunner().invoke(main, ["train", "export", str(run / "train" / "policy"), "--out", str(out)])
     assert again.exit_code != 0 and "already exists" in again.output
     bad = CliRunner().invoke(main, ["train", "export", str(tmp_path), "--out", str(tmp_path / "x")])
     assert bad.exit_code != 0 and "not a training checkpoint" in bad.output
     assert len(bad.output.strip().splitlines()) == 1
+
+
+def test_an_interrupted_export_leaves_no_run_behind(episodes, tmp_path, tiny, monkeypatch):
+    """Export is all or nothing: a crash while copying data.json beside the model leaves no out/train/policy
+    (a model without its data.json, or the data.json without a model, would load wrongly), and a retry works."""
+    import shutil
+
+    run = tmp_path / "run"
+    args = ["train", "policy", "--episodes", str(episodes), "--run-dir", str(run), "--steps", "2"]
+    sets = tiny.args("train.warmup_steps=0", "train.checkpoint_every=2", policy="act")
+    assert (result := CliRunner().invoke(main, [*args, *sets])).exit_code == 0, result.output
+    from cogrobot.train.state import export_checkpoint
+
+    def crash(*a, **k):
+        raise OSError("disk full")
+
+    out = tmp_path / "last"
+    monkeypatch.setattr(shutil, "copy2", crash)
+    with pytest.raises(OSError, match="disk full"):
+        export_checkpoint(run / "train" / "policy", out, get_registry())
+    assert not (out / "train").exists() or not any((out / "train").iterdir())
+    monkeypatch.undo()
+    model = export_checkpoint(run / "train" / "policy", out, get_registry())
+    assert (model / "model.safetensors").is_file() and (model.parent / "data.json").is_file()
 
 
 # ------------------------------------------------------------------------------------------ goal-act

@@ -387,14 +387,13 @@ class Trainer:
             "global_batch": cfg.batch_size,
             "samples_per_s": (step - first_step) * cfg.batch_size / max(seconds, 1e-9),
         }
-        best = self.val["best_step"] is not None and cfg.export == "best"
-        if self.val["best_step"] is not None:
+        scored = self.val["best_step"] is not None
+        if scored:
             summary["validation"] = {"metric": task.validation.metric, "export": cfg.export, **self.val}
-        if best:  # the best-scoring weights, exported when they scored
-            summary["model_dir"] = str(self.dir.model)
+        summary["model_dir"] = str(self.dir.model)
         if self.is_main:
-            if not best:
-                summary["model_dir"] = str(self._export(model, ema))
+            if not (scored and cfg.export == "best"):  # else the best-scoring weights went out when they scored
+                self._export(model, ema)
             write_json(self.dir.summary_file, summary)
         if self.world > 1:
             torch.distributed.barrier()

@@ -239,8 +239,9 @@ def load_weights_for_init(path: str | Path, prefer_ema: bool = True) -> dict[str
 
 def export_checkpoint(source: str | Path, out: str | Path, registry, ema: bool = True) -> Path:
     """A checkpoint's weights as the model of a new run folder ``out``: ``out/train/<task>/model`` (config.json
-    and model.safetensors, written to a temporary folder, then renamed), with the training folder's data.json
-    and run.yaml copied beside it, so whatever loads a run's model (``cogrobot eval --policy OUT``) uses them.
+    and model.safetensors) with the training folder's data.json and run.yaml beside it, so whatever loads a
+    run's model (``cogrobot eval --policy OUT``) uses them. All of ``out/train/<task>`` is written in a temporary
+    folder and renamed into place: an interrupted export leaves nothing half-written.
 
     ``source`` is a checkpoint folder or a training folder (its latest checkpoint). A training that scores
     held-out data exports its best-scoring weights as its model; this gives any other step's, e.g. the last
@@ -252,16 +253,20 @@ def export_checkpoint(source: str | Path, out: str | Path, registry, ema: bool =
     if not (source / "state.json").is_file() or not (source / "config.json").is_file():
         raise DataError(f"{source}: not a training checkpoint (no state.json and config.json)")
     training = source.parent.parent
-    dest = Path(out) / "train" / training.name / "model"
-    if dest.exists():
-        raise DataError(f"{dest} already exists: export into a new run folder")
+    folder = Path(out) / "train" / training.name
+    if folder.exists():
+        raise DataError(f"{folder} already exists: export into a new run folder")
     component = ckpt.rebuild(read_json(source / "config.json"), registry)
     component.load_state_dict(load_weights_for_init(source, prefer_ema=ema))
-    tmp = dest.with_name(dest.name + ".tmp")
+    tmp = folder.with_name(f".{folder.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    ckpt.save(component, tmp)
-    for name in ("data.json", "run.yaml"):
-        if (training / name).is_file():
-            shutil.copy2(training / name, dest.parent / name)
-    os.replace(tmp, dest)
-    return dest
+    try:
+        ckpt.save(component, tmp / "model")
+        for name in ("data.json", "run.yaml"):
+            if (training / name).is_file():
+                shutil.copy2(training / name, tmp / name)
+        os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder / "model"
