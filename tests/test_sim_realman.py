@@ -133,12 +133,13 @@ def test_success_needs_the_lift_and_both_grippers(sim):
     assert not sim.success() and not sim.holding("left")
 
 
-def _place_rope(s, x: float) -> None:
-    """Lay pull-box's rope straight along y at height of the box's lower half, its centre line at world x."""
+def _place_rope(s, x: float, z: float = scene.TABLE_TOP + scene.KNOB) -> None:
+    """Lay pull-box's rope straight along y, its centre line at world x and height z (default: on the table, at
+    the height of the box's lower half)."""
     m = s.model
     rope = m.jnt_qposadr[m.joint("rope").id]
     half = scene.ROPE_LENGTH / 2 - scene.KNOB
-    s.data.qpos[rope : rope + 7] = [x, s.data.qpos[s._free + 1] + half, scene.TABLE_TOP + scene.KNOB, 1, 0, 0, 0]
+    s.data.qpos[rope : rope + 7] = [x, s.data.qpos[s._free + 1] + half, z, 1, 0, 0, 0]
     for k in range(scene.ROPE_SEGMENTS):
         adr = m.jnt_qposadr[m.joint(f"rope/seg{k}").id]
         s.data.qpos[adr : adr + 4] = [1, 0, 0, 0]
@@ -164,6 +165,13 @@ def test_pull_box_success_is_the_box_moved_towards_the_robot_by_the_rope_behind_
             mujoco.mj_forward(s.model, s.data)
             assert s.success() is solved, (dx, rope_at)
             assert s.rope_behind_box() is (rope_at == 1), (dx, rope_at)
+        # far enough, the rope lying across the box's top behind its centre: dragged with the rope on it
+        on_top = scene.TABLE_TOP + 2 * scene.BOX[2] + scene.ROPE_RADIUS * 0.5
+        _place_rope(s, s.data.qpos[f] + 0.6 * scene.BOX[0], on_top)
+        mujoco.mj_forward(s.model, s.data)
+        pairs = [{int(c.geom1), int(c.geom2)} for c in s.data.contact[: s.data.ncon]]
+        assert any(p & s._rope_geoms and p & s._object_geoms for p in pairs)  # the rope does touch the box
+        assert not s.rope_behind_box() and not s.success()
     finally:
         s.close()
 

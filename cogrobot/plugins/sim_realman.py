@@ -17,8 +17,8 @@ Tasks (initial states drawn from ``seed``; the ranges are the ``*_RANGE`` consta
   of 4 cm on ball joints, 18 mm thick, a 36 mm ball at each end). Success: the box has moved
   ``PULL_DISTANCE`` towards the robot (along -x) from where it settled after the reset, stands upright
   (``BOX_UPRIGHT``: tipped over its front edge, its centre moves 10 cm towards the robot unpulled) and the rope
-  is doing the pulling: it touches the box on the box's far half (``rope_behind_box``), so a box pushed or
-  dragged by the grippers alone is no success.
+  is doing the pulling: it touches the box's far face below its top (``rope_behind_box``), so a box pushed or
+  dragged by the grippers alone, or with the rope lying on it, is no success.
 """
 
 from __future__ import annotations
@@ -160,13 +160,17 @@ class RealmanSim(MujocoArms, Simulator):
         return touched == self._finger_geoms[side]
 
     def rope_behind_box(self) -> bool:
-        """pull-box: a rope geom touches the box at a point on the box's far half (box frame x > 0, the side
-        away from the robot): the rope lies behind the box, where pulling it moves the box."""
+        """pull-box: a rope geom touches the box's far face (the side away from the robot: box frame x within a
+        rope's thickness of +half size) below its top: the rope lies behind the box, where pulling it moves the
+        box. A rope lying on the box's top or along a side face is not behind it."""
         pos, rot = self.data.xpos[self._object_body], self.data.xmat[self._object_body].reshape(3, 3)
+        far, top = scene.BOX[0] - 2 * scene.ROPE_RADIUS, scene.BOX[2] - scene.ROPE_RADIUS
         for con in self.data.contact[: self.data.ncon]:
             pair = {int(con.geom1), int(con.geom2)}
-            if pair & self._rope_geoms and pair & self._object_geoms and float((con.pos - pos) @ rot[:, 0]) > 0:
-                return True
+            if pair & self._rope_geoms and pair & self._object_geoms:
+                x, _, z = rot.T @ (con.pos - pos)  # the contact point in the box's frame
+                if x > far and z < top:
+                    return True
         return False
 
     def _command(self, action: np.ndarray) -> None:
