@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -54,6 +55,18 @@ def test_a_model_trained_on_another_flow_scale_is_scored_in_pixels():
     right, zero = clip_epe(data, pred, gt, 2.0, units.normalizer, units.mag(2.0))
     wrong, _ = clip_epe(data, pred, gt, 2.0)  # read in the data's units: half the motion
     assert right < 0.05 < 0.3 < wrong and zero > 0.5
-    clipwise = FlowNormalizer("clip", 2.0, 0.5, "cogrobot")  # per-clip scales follow the clip
-    clip_units = prediction_units(trained, clipwise)
+    # the ground truth the flow-to-video oracle reads is redrawn on the model's scale; alike scales: as it was
+    from cogrobot.data.flowviz import flow_to_video
+
+    motion = np.random.default_rng(0).uniform(-1.5, 1.5, (4, 8, 8, 2)).astype(np.float32)
+    redrawn = units.redraw(flow_to_video(motion, 2.0, 0.5, "cogrobot"), 2.0, data)
+    read = units.normalizer.decode(redrawn, 4.0)  # read as the model reads it: the same motion, in pixels
+    assert np.abs(read - motion).max() < 0.1 < 0.5 < np.abs(units.normalizer.decode(redrawn, 2.0) - motion).max()
+    same = flow_to_video(motion, 4.0, 0.5, "cogrobot")
+    alike = FlowNormalizer("dataset", 4.0, 0.5, "cogrobot")
+    assert prediction_units(trained, alike).redraw(same, 4.0, alike) is same
+    clipwise = FlowNormalizer("clip", 2.0, 0.5, "cogrobot")  # scored on per-clip data: still its own scale
+    assert prediction_units(trained, clipwise).mag(3.0) == 4.0
+    per_clip_model = {**trained, "mode": "clip"}  # a model trained on per-clip scales follows the clip's
+    clip_units = prediction_units(per_clip_model, clipwise)
     assert clip_units.normalizer is clipwise and clip_units.mag(3.0) == 3.0

@@ -48,17 +48,26 @@ class PredictionUnits:
         """The max_mag a generated flow video of a clip whose data max_mag is ``clip_mag`` decodes with."""
         return clip_mag if self.max_mag is None else self.max_mag
 
+    def redraw(self, video: np.ndarray, clip_mag: float, data: FlowNormalizer) -> np.ndarray:
+        """A flow video of the scored data (drawn by ``data`` at ``clip_mag``) drawn as the model reads flow, e.g.
+        the ground truth given to flow-to-video; the same array when the two draw alike."""
+        own, mag = self.normalizer, self.mag(clip_mag)
+        if (own.gamma, own.wheel, mag) == (data.gamma, data.wheel, clip_mag):
+            return video
+        return own.encode(data.decode(video, clip_mag), mag)
+
 
 def prediction_units(trained: dict, data: FlowNormalizer) -> PredictionUnits:
     """How a model's generated flow videos decode to pixels.
 
-    ``trained`` is the normaliser of the model's training data (``models.normalizer``). When both it and the
-    scored data draw flow on one scale for the whole dataset, the model's output is read on its own scale, so a
-    model scored on data prepared with another flow source or scale (DIS-trained text-to-flow against exact
-    flow) is measured in pixels, not in the other data's units. Per-clip scales ('clip' mode) follow the clip.
+    ``trained`` is the normaliser of the model's training data (``models.normalizer``). A model trained on one
+    scale for the whole dataset draws its flow on that scale whatever data it is scored on (the planner decodes
+    it so), so its output is read on its own scale: a model scored on data prepared with another flow source,
+    scale or mode (DIS-trained text-to-flow against exact flow) is measured in pixels, not in the other data's
+    units. A model trained on per-clip scales ('clip' mode) has no scale of its own: it follows the clip's.
     """
     own = FlowNormalizer.from_dict(trained, "the run's training data")
-    if own.mode == "dataset" and data.mode == "dataset":
+    if own.mode == "dataset":
         return PredictionUnits(own, own.max_mag)
     return PredictionUnits(data, None)
 
@@ -128,8 +137,9 @@ def score_video_run(
         chw = lambda v: np.moveaxis(v, -1, -3)[None]  # noqa: E731  (F, H, W, 3) -> (1, F, 3, H, W)
         oracle = None
         if models.video.uses_flow:  # the same clip from the ground-truth flow: what perfect flow would give
-            from_gt = planner.video_from_flow(gt[0], item["instruction"], gt_flow)
-            oracle = chw(planner.composite(from_gt, gt[0], gt_flow))
+            model_gt = units.redraw(gt_flow, mag, norm)  # on the models' scale, as they read flow
+            from_gt = planner.video_from_flow(gt[0], item["instruction"], model_gt)
+            oracle = chw(planner.composite(from_gt, gt[0], model_gt))
         recon = None
         if isinstance(models.video, LatentVideoGenerator):
             with torch.no_grad():
