@@ -323,6 +323,9 @@ def test_goal_act_config_names_what_it_cannot_do():
         cls.parse_config({"goal_source": "planner"})
     with pytest.raises(ConfigError, match="field 'goal_backbone'"):
         cls.parse_config({"goal_backbone": "twin"})
+    with pytest.raises(ConfigError, match="goal_encoder_weights needs goal_backbone 'own'"):
+        cls.parse_config({"goal_encoder_weights": "resnet18.safetensors"})  # else silently unused
+    assert cls.parse_config({"goal_encoder_weights": "r.safetensors", "goal_backbone": "own"}).goal_backbone == "own"
     with pytest.raises(ConfigError, match="has no field 'goal_backbone'"):
         get_registry().get("policy", "act").parse_config({"goal_backbone": "own"})
 

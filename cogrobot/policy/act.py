@@ -113,10 +113,20 @@ class GoalACTConfig(ACTConfig, GoalConfig):
     )
     goal_backbone: Literal["shared", "own"] = Field(
         "shared",
+        validate_default=True,  # the default 'shared' with goal_encoder_weights is checked too
         description="The goal frame's ResNet-18: 'shared' = the observation's backbone and 1x1 projection (a run "
         "started with --init-from an 'act' run has a trained goal encoder from the first step); 'own' = a second "
         "ResNet-18 and projection (goal_encoder_weights), as the paper's two encoders.",
     )
+
+    @field_validator("goal_backbone")
+    @classmethod
+    def _weights_need_own(cls, v: str, info: ValidationInfo) -> str:
+        if v == "shared" and info.data.get("goal_encoder_weights"):
+            raise ValueError(
+                "goal_encoder_weights needs goal_backbone 'own' (the 'shared' goal encoder is the observation's)"
+            )
+        return v
 
 
 # ---------------------------------------------------------------------------------------- transformer
