@@ -3,7 +3,8 @@
 A crash or kill mid-write leaves the old file (or nothing), never half a file. A full disk or quota
 (ENOSPC, EDQUOT) inside :func:`atomic_path` or :func:`disk_space` becomes a one-line
 :class:`~cogrobot.core.errors.DiskFullError` naming the path being written. A finished folder replaces an
-older one with :func:`publish_dir` (an atomic exchange where the OS has one: a reader never finds neither).
+older one with :func:`publish_dir` (an atomic exchange where the OS has one: a reader never finds neither);
+:func:`staged_dir` is the block that fills a temporary folder and publishes it, or removes it on an error.
 """
 
 from __future__ import annotations
@@ -131,6 +132,23 @@ def _exchange(a: Path, b: Path) -> bool:
     if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP):
         return False  # a file system or kernel without the exchange
     raise OSError(err, os.strerror(err), str(a), None, str(b))
+
+
+@contextmanager
+def staged_dir(final: str | os.PathLike) -> Iterator[Path]:
+    """A fresh temporary folder beside ``final`` for the block to fill; when the block ends it becomes ``final``
+    (:func:`publish_dir`, replacing an older one), and when the block raises it is removed. So ``final`` is
+    the old folder (or none) or the whole new one, never a part of it."""
+    final = Path(final)
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    publish_dir(tmp, final)
 
 
 def publish_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> Path:

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from cogrobot.core.errors import DataError
-from cogrobot.io import FILE_MODE, atomic_path, publish_dir, read_json, write_json, write_text
+from cogrobot.io import FILE_MODE, atomic_path, publish_dir, read_json, staged_dir, write_json, write_text
 
 
 def test_failed_write_keeps_the_old_file_and_leaves_no_temp(tmp_path):
@@ -88,3 +88,17 @@ def test_publish_dir_without_an_exchange_still_replaces(tmp_path, monkeypatch):
     publish_dir(_folder(tmp_path / ".new", "new"), final)
     assert (final / "weights.txt").read_text() == "new"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]
+
+
+def test_staged_dir_publishes_the_whole_folder_or_nothing(tmp_path):
+    final = _folder(tmp_path / "model", "old")
+    with pytest.raises(RuntimeError, match="killed"), staged_dir(final) as tmp:
+        (tmp / "weights.txt").write_text("half")
+        raise RuntimeError("killed mid-write")
+    assert (final / "weights.txt").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"], "the temporary folder is removed"
+    with staged_dir(tmp_path / "new" / "model") as tmp:  # parents made; published when the block ends
+        (tmp / "weights.txt").write_text("new")
+        assert not (tmp_path / "new" / "model").exists()
+    assert (tmp_path / "new" / "model" / "weights.txt").read_text() == "new"
+    assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["model"]

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from cogrobot import checkpoint
 from cogrobot.cli import main
 from cogrobot.core import Observation, PolicyBatch
-from cogrobot.core.errors import ConfigError
+from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.policy.control import (
     RecedingHorizon,
     TemporalEnsemble,
@@ -288,6 +288,10 @@ def test_an_interrupted_export_leaves_no_run_behind(episodes, tmp_path, tiny, mo
     monkeypatch.undo()
     model = export_checkpoint(run / "train" / "policy", out, get_registry())
     assert (model / "model.safetensors").is_file() and (model.parent / "data.json").is_file()
+    loose = tmp_path / "loose" / "checkpoints" / "step"  # a checkpoint copied out of its training folder
+    shutil.copytree(run / "train" / "policy" / "checkpoints" / "step-00000002", loose)
+    with pytest.raises(DataError, match="no data.json in .*loose: export a checkpoint inside its training folder"):
+        export_checkpoint(loose, tmp_path / "x", get_registry())
 
 
 # ------------------------------------------------------------------------------------------ goal-act

@@ -23,7 +23,6 @@ import json
 import math
 import os
 import random
-import shutil
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields, is_dataclass, replace
@@ -36,7 +35,7 @@ from torch import nn
 
 from cogrobot.config.train import TrainConfig
 from cogrobot.core.errors import ConfigError, DataError
-from cogrobot.io import publish_dir, write_json
+from cogrobot.io import staged_dir, write_json
 from cogrobot.rundir import TrainDir
 from cogrobot.train import state as ckpt
 
@@ -249,12 +248,9 @@ class Trainer:
 
     def _export(self, model: nn.Module, ema: EMA | None) -> Path:
         """Write the final weights (EMA when on) as the training's model, atomically (temp folder + exchange)."""
-        final = self.dir.model
-        tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        ckpt.save_model_weights(model, tmp, state=ema.state_dict(model) if ema else None)
-        return publish_dir(tmp, final)  # an eval loading the model meanwhile finds the old one or the new
+        with staged_dir(self.dir.model) as tmp:  # an eval loading the model meanwhile finds the old one or the new
+            ckpt.save_model_weights(model, tmp, state=ema.state_dict(model) if ema else None)
+        return self.dir.model
 
     # ------------------------------------------------------------------ main loop
     def fit(self) -> dict[str, Any]:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from cogrobot.core.errors import DataError
-from cogrobot.io import read_json
+from cogrobot.io import read_json, staged_dir
 from cogrobot.weights import read_weights, recorded_digest, save_weights
 
 STEP_RE = re.compile(r"^step-(\d{8})$")
@@ -171,10 +171,8 @@ def write_checkpoint(
     checkpoints = Path(checkpoints)
     checkpoints.mkdir(parents=True, exist_ok=True)
     final = step_dir(checkpoints, step)
-    tmp = checkpoints / f".{final.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
+    # a checkpoint of the same step, from a run killed after writing it, is replaced
+    with staged_dir(final) as tmp:
         digests = {"model.safetensors": save_model_weights(model, tmp)}
         opt_tensors, opt_skeleton = flatten(optimizer.state_dict())
         digests["optimizer.safetensors"] = save_weights(opt_tensors, tmp / "optimizer.safetensors")
@@ -187,12 +185,6 @@ def write_checkpoint(
         for f in tmp.iterdir():
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
-        if final.exists():  # a checkpoint of the same step from a run that was killed after writing it
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     for old in list_checkpoints(checkpoints)[:-keep_last]:
         shutil.rmtree(old, ignore_errors=True)
     return final
@@ -253,20 +245,16 @@ def export_checkpoint(source: str | Path, out: str | Path, registry, ema: bool =
     if not (source / "state.json").is_file() or not (source / "config.json").is_file():
         raise DataError(f"{source}: not a training checkpoint (no state.json and config.json)")
     training = source.parent.parent
+    if not (training / "data.json").is_file():
+        raise DataError(f"{source}: no data.json in {training}: export a checkpoint inside its training folder")
     folder = Path(out) / "train" / training.name
     if folder.exists():
         raise DataError(f"{folder} already exists: export into a new run folder")
     component = ckpt.rebuild(read_json(source / "config.json"), registry)
     component.load_state_dict(load_weights_for_init(source, prefer_ema=ema))
-    tmp = folder.with_name(f".{folder.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with staged_dir(folder) as tmp:
         ckpt.save(component, tmp / "model")
         for name in ("data.json", "run.yaml"):
             if (training / name).is_file():
                 shutil.copy2(training / name, tmp / name)
-        os.replace(tmp, folder)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return folder / "model"
