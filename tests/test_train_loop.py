@@ -256,6 +256,9 @@ def test_init_from_widens_a_convolution_that_gained_input_channels():
     assert torch.allclose(dst(torch.cat([x, torch.randn_like(x)], 1)), src(x), atol=1e-6)  # new channels ignored
     counts = load_matching(narrow, src.state_dict(), "src")  # a Linear that gained inputs is not guessed at
     assert counts["widened"] == [] and counts["skipped"] == 1
+    up = nn.Sequential(nn.Conv2d(2, 4, 1), nn.ConvTranspose2d(4, 3, 3))
+    wider = nn.Sequential(nn.Conv2d(2, 4, 1), nn.ConvTranspose2d(4, 6, 3))  # its kernel's dim 1: output channels
+    assert load_matching(wider, up.state_dict(), "src")["widened"] == []
 
 
 def test_non_finite_loss_stops_before_the_update(tmp_path):

@@ -132,16 +132,19 @@ def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
 def load_matching(model: nn.Module, weights: dict[str, torch.Tensor], source: str) -> dict[str, int | list[str]]:
     """Copy every tensor of ``weights`` whose name and shape match into ``model``; counts what happened.
 
-    A convolution kernel (4-D) that only gained input channels (an image encoder given more channels stacked
-    after the old ones, e.g. ``goal_flow: channels``) is widened: the old kernel fills the leading channels and
-    the new ones start at zero, so the model first computes what the source did (listed in ``widened``).
+    A ``Conv2d`` kernel that only gained input channels (an image encoder given more channels stacked after
+    the old ones, e.g. ``goal_flow: channels``) is widened: the old kernel fills the leading channels and the
+    new ones start at zero, so the model first computes what the source did (listed in ``widened``). Other
+    4-D tensors are not (a transposed convolution's dim 1 is its output channels).
     """
     own = model.state_dict()
     match = {k: v for k, v in weights.items() if k in own and own[k].shape == v.shape}
     widened = []
     for k, v in weights.items():
         mine = own.get(k)
-        if k in match or mine is None or v.ndim != 4 or mine.ndim != 4:
+        if k in match or mine is None or v.ndim != 4 or mine.ndim != 4 or not k.endswith(".weight"):
+            continue
+        if not isinstance(model.get_submodule(k.rsplit(".", 1)[0]), nn.Conv2d):
             continue
         if mine.shape[0] == v.shape[0] and mine.shape[2:] == v.shape[2:] and mine.shape[1] > v.shape[1]:
             wide = torch.zeros_like(mine)
