@@ -100,15 +100,66 @@ for _task in TASKS:
     help="Episode file or folder of HDF5 episodes (e.g. from 'cogrobot sim demos').",
 )
 @click.option("--strict", is_flag=True, help="Stop at the first bad episode file instead of skipping it.")
+@click.option(
+    "--val-sim",
+    default=None,
+    metavar="NAME",
+    help="Closed-loop validation: every train.eval_every steps run --val-rollouts episodes in this simulator; "
+    "their success rate picks the exported weights and drives train.patience (seeds from 200000 on, apart "
+    "from demo and eval seeds).",
+)
+@click.option("--val-set", "val_sets", multiple=True, metavar="KEY=VALUE", help="Its config, e.g. task=transfer-cube.")
+@click.option("--val-rollouts", default=10, show_default=True, type=click.IntRange(1), help="Episodes per validation.")
+@click.option("--val-max-steps", default=200, show_default=True, type=click.IntRange(1), help="Steps per episode.")
+@click.option(
+    "--val-planner",
+    default="oracle",
+    show_default=True,
+    metavar="RUN|oracle",
+    help="Goals for a goal-conditioned policy: 'oracle' (the expert's future frames) or a video run.",
+)
+@click.option(
+    "--val-replan-every", default=8, show_default=True, type=click.IntRange(1), help="Control steps between plans."
+)
 @_run_options
-def policy(config, episodes, strict, run_dir, resume, init_from, steps):
+def policy(
+    config,
+    episodes,
+    strict,
+    val_sim,
+    val_sets,
+    val_rollouts,
+    val_max_steps,
+    val_planner,
+    val_replan_every,
+    run_dir,
+    resume,
+    init_from,
+    steps,
+):
     """Train the run's policy (--policy: goal-diffusion, diffusion-policy, dp3, act, goal-act, ...) on episodes.
 
     Bad episode files are skipped and listed, as 'cogrobot data prepare' does (--strict stops instead)."""
     from cogrobot.policy.train import TASK, train_policy
 
     assembler, run = _prepare(config, TASK, run_dir, steps)
-    result = train_policy(assembler, run, episodes, resume=resume, init_from=init_from, strict=strict, log=click.echo)
+    rollouts = None
+    if val_sim is not None:
+        from cogrobot.config import apply_sets
+        from cogrobot.control.validation import RolloutValidation
+
+        rollouts = RolloutValidation(
+            assembler.registry,
+            val_sim,
+            apply_sets({}, val_sets),
+            episodes=val_rollouts,
+            max_steps=val_max_steps,
+            planner=val_planner,
+            replan_every=val_replan_every,
+        )
+    result = train_policy(
+        assembler, run, episodes, resume=resume, init_from=init_from, strict=strict, rollouts=rollouts, log=click.echo
+    )
     _report(result)
 
 

@@ -33,6 +33,7 @@ from cogrobot.rundir import RunDir, load_policy
 
 if TYPE_CHECKING:
     from cogrobot.policy.data import PolicyDataset
+    from cogrobot.train.loop import Validation
 
 TASK = "policy"
 
@@ -126,11 +127,14 @@ def build_policy_task(assembler: Assembler, episodes: str | Path, strict: bool =
     return task, data.train, data.paths
 
 
-def build_policy_training(assembler: Assembler, episodes: str | Path, strict: bool = False):
+def build_policy_training(assembler: Assembler, episodes: str | Path, strict: bool = False, rollouts=None):
     """(:class:`~cogrobot.train.loop.TrainTask` with its held-out validation when there is one, :class:`PolicyData`).
 
     Bad episode files are skipped and listed in ``PolicyData.bad`` (:class:`~cogrobot.data.episodes.BadEpisodes`,
-    as ``cogrobot data prepare`` does); ``strict`` raises at the first.
+    as ``cogrobot data prepare`` does); ``strict`` raises at the first. ``rollouts``: closed-loop validation
+    (:class:`cogrobot.control.validation.RolloutValidation`, or anything with its ``metric``, ``check(policy)``
+    and ``__call__(policy) -> {metric: value}``): its success rate, higher is better, then picks the best step
+    and drives patience, beside the held-out open-loop error when episodes are held out.
     """
     from cogrobot.core.errors import ConfigError
     from cogrobot.data.episodes import BadEpisodes, list_episodes, readable_episodes
@@ -175,8 +179,20 @@ def build_policy_training(assembler: Assembler, episodes: str | Path, strict: bo
     validation = None
     if val is not None:
         validation = Validation(held_out_score(val, tcfg.eval_clips, seed), "open_loop_mse", lower_is_better=True)
+    if rollouts is not None:
+        rollouts.check(policy)
+        validation = Validation(with_rollouts(validation, rollouts), rollouts.metric, lower_is_better=False)
     task = TrainTask(TASK, policy, policy.loss, loader, tcfg.batch_size, validation=validation)
     return task, PolicyData(list(paths), names, held_out, dataset, val, bad.bad)
+
+
+def with_rollouts(held_out: Validation | None, rollouts) -> Callable:
+    """``score(policy)``: the closed-loop rollouts' metric, and the held-out open-loop scores when there are any."""
+
+    def score(policy) -> dict[str, float]:
+        return {**(held_out.score(policy) if held_out is not None else {}), **rollouts(policy)}
+
+    return score
 
 
 def held_out_score(val: PolicyDataset, samples: int, seed: int) -> Callable:
@@ -203,6 +219,7 @@ def train_policy(
     resume: bool = False,
     init_from: str | Path | None = None,
     strict: bool = False,
+    rollouts=None,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Train the run's policy into ``run``'s ``train/policy``; returns the Trainer's summary, with the bad
@@ -214,7 +231,11 @@ def train_policy(
     out = run.training(TASK)
     tcfg = config.train.for_task(TASK)
     check_resume(out, tcfg, resume)
-    task, data = build_policy_training(assembler, episodes, strict)
+    if rollouts is not None and not tcfg.eval_every:
+        from cogrobot.core.errors import ConfigError
+
+        raise ConfigError("closed-loop validation (--val-sim) needs train.eval_every > 0: how often to run it")
+    task, data = build_policy_training(assembler, episodes, strict, rollouts)
     dataset, paths = data.train, data.paths
     trainer = Trainer(task, tcfg, out, seed=config.seed, resume=resume, init_from=init_from, log=log)
     if trainer.is_main:
