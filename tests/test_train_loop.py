@@ -21,6 +21,7 @@ from safetensors.torch import load_file
 from torch import nn
 
 from cogrobot.config.train import TrainConfig
+from cogrobot.core.errors import ConfigError
 from cogrobot.train.data import IndexedLoaderFactory, ShardedBatchSampler
 from cogrobot.train.loop import Trainer, TrainTask, Validation, load_matching
 from cogrobot.train.state import flatten, list_checkpoints, read_checkpoint, unflatten
@@ -229,6 +230,16 @@ def test_validation_survives_a_resume(tmp_path):
     Trainer(validated_task(), toy_config(eval_every=5), part, seed=3, resume=True).fit()
     assert val_rows(part) == val_rows(full) and losses(part) == losses(full)
     assert read_checkpoint(list_checkpoints(part / "checkpoints")[-1])["state"]["validation"]["best_step"] is not None
+
+
+def test_a_resume_scored_by_another_metric_is_refused(tmp_path):
+    """A best of one metric (an open-loop error) cannot be compared with another (a rollout success rate)."""
+    Trainer(validated_task(), toy_config(steps=10, eval_every=5), tmp_path, seed=3).fit()
+    other = validated_task()
+    other.validation = Validation(other.validation.score, "other", lower_is_better=False)
+    with pytest.raises(ConfigError, match="was scored by mse, this resume by other"):
+        Trainer(other, toy_config(eval_every=5), tmp_path, seed=3, resume=True).fit()
+    Trainer(validated_task(), toy_config(eval_every=5), tmp_path, seed=3, resume=True).fit()  # the same: resumes
 
 
 def test_init_from_starts_from_another_runs_weights(tmp_path):

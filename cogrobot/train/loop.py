@@ -276,6 +276,12 @@ class Trainer:
             step, epoch, pos = data["state"]["step"], data["state"]["epoch"], data["state"]["epoch_step"]
             ckpt.set_rng_state(data["state"]["rng"])
             self.val.update(data["state"].get("validation") or {})
+            scored_by, now = self.val.get("metric"), task.validation.metric if task.validation else None
+            if scored_by and now and scored_by != now:  # a best of one metric cannot be compared with the other
+                raise ConfigError(
+                    f"[{task.name}] {found} was scored by {scored_by}, this resume by {now}: resume with the same "
+                    "validation (e.g. the same --val-sim) or start a new run (--init-from the checkpoint)"
+                )
             self.log(f"[{task.name}] resumed from {found} (step {step})")
             if self.val["stopped"]:
                 self.log(f"[{task.name}] it had stopped early at step {step}: its held-out metric no longer improved")
@@ -289,6 +295,8 @@ class Trainer:
             )
         elif self.resume:
             self.log(f"[{task.name}] no checkpoint in {self.dir.checkpoints}; starting from step 0")
+        if task.validation is not None:
+            self.val["metric"] = task.validation.metric  # checkpoints record what their best was scored by
         ema = EMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
         if ema is not None and found is not None and data["ema"] is not None:
             ema.load(data["ema"])
