@@ -84,5 +84,16 @@ def test_a_goal_policy_needs_a_planner_for_its_rollouts(episodes, tiny):
 
     config = tiny.config(policy="goal-act")
     rollouts = RolloutValidation(get_registry(), "aloha", {"task": "transfer-cube"}, planner=None)
-    with pytest.raises(ConfigError, match="--val-planner: policy 'goal-act' is goal-conditioned"):
+    with pytest.raises(
+        ConfigError, match="policy 'goal-act' is goal-conditioned: give --val-planner RUN or --val-planner oracle"
+    ):
         build_policy_training(Assembler(config, get_registry()), episodes, rollouts=rollouts)
+
+
+def test_a_policy_that_sees_the_predicted_flow_is_refused_oracle_goals_before_training():
+    from cogrobot.control.validation import RolloutValidation
+
+    cls = get_registry().get("policy", "goal-diffusion")
+    policy = cls(cls.parse_config({"goal_flow": "channels", "goal_cache": "x"}), action_dim=14, state_dim=14)
+    with pytest.raises(ConfigError, match="sees the predicted flow .* planner 'oracle' has no text-to-flow model"):
+        RolloutValidation(get_registry(), "aloha", {"task": "transfer-cube"}).check(policy)

@@ -75,20 +75,27 @@ class EvalSpec:
     temporal_ensemble: float | str = "policy"
 
     def load_policy(self, registry):
-        from cogrobot.control.planner import predicts_flow
-        from cogrobot.core.errors import ConfigError
         from cogrobot.rundir import load_policy
 
         policy = load_policy(self.policy_path, registry)
+        self.check_policy(policy)
+        return policy
+
+    def check_policy(self, policy, flag: str = "--planner") -> None:
+        """A one-line ConfigError when the planner cannot drive ``policy``: a goal-conditioned one without a
+        planner, or one that sees the predicted flow with a planner that predicts none. ``flag`` names the
+        option that sets the planner."""
+        from cogrobot.control.planner import predicts_flow
+        from cogrobot.core.errors import ConfigError
+
         if policy.uses_goal and self.planner_spec in (None, "", "none"):
-            raise ConfigError(f"policy '{policy.name}' is goal-conditioned: give --planner RUN or --planner oracle")
+            raise ConfigError(f"policy '{policy.name}' is goal-conditioned: give {flag} RUN or {flag} oracle")
         if policy.uses_goal_flow and not predicts_flow(self.planner_spec):
             raise ConfigError(
                 f"policy '{policy.name}' sees the predicted flow (goal_flow '{policy.config.goal_flow}'), but "
                 f"planner '{self.planner_spec}' has no text-to-flow model to predict it (the oracle and SFT runs "
                 "have none); give a video run with a trained text-to-flow model"
             )
-        return policy
 
     def build(self, registry, policy=None) -> tuple[Simulator, Callable[[], object], Planner | None]:
         """(simulator, controller factory, planner or None) through ``registry``, the one way both paths build them.

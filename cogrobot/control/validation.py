@@ -54,13 +54,8 @@ class RolloutValidation:
         self.spec = EvalSpec(sim_name, dict(sim_params), "", planner, sample_steps, frame_interval)
 
     def check(self, policy) -> None:
-        """Refuse, now, a goal-conditioned policy without a planner (as ``cogrobot eval`` does)."""
-        from cogrobot.core.errors import ConfigError
-
-        if policy.uses_goal and self.spec.planner_spec in (None, "", "none"):
-            raise ConfigError(
-                f"--val-planner: policy '{policy.name}' is goal-conditioned; give a video run or 'oracle'"
-            )
+        """Refuse, now, a policy the planner cannot drive (``cogrobot eval``'s checks)."""
+        self.spec.check_policy(policy, flag="--val-planner")
 
     def __call__(self, policy) -> dict[str, float]:
         sim, make_controller, plan = self.spec.build(self.registry, policy)

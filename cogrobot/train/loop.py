@@ -396,7 +396,7 @@ class Trainer:
         }
         scored = self.val["best_step"] is not None
         if scored:
-            summary["validation"] = {"metric": task.validation.metric, "export": cfg.export, **self.val}
+            summary["validation"] = {"export": cfg.export, **self.val}  # self.val names its metric
         summary["model_dir"] = str(self.dir.model)
         if self.is_main:
             if not (scored and cfg.export == "best"):  # else the best-scoring weights went out when they scored
