@@ -18,7 +18,10 @@ with a CPU hog on one of 2 cores, benchmarks/bench_generator.py --busy). The pol
   rate-limited, re-decides it from the load since the last look, so a long training that meets a
   new neighbour drops to the free cores and comes back when they are free again.
 - **Compile** (:func:`compile_mode`): ``auto`` / ``on`` / ``off`` from ``cogrobot --compile`` or
-  ``COGROBOT_COMPILE``; the models decide what ``auto`` means for them (see cogrobot.models.dit).
+  ``COGROBOT_COMPILE``; the models decide what ``auto`` means for them (see cogrobot.models.dit). A job
+  that knows how often it will plan (a closed-loop evaluation, a goal cache) decides once, before its
+  first plan (:func:`planned_compile`, :func:`compiling`): compiled kernels round differently from
+  eager ones, so a switch in the middle would make an episode's actions depend on when it ran.
 - **bf16**: :func:`native_bf16` is true only when the CPU flags list AVX512-BF16 or AMX-BF16; a
   CPU without them emulates bf16 matmuls and gets slower, so nothing assumes it. :func:`bf16_autocast`
   (``COGROBOT_PRECISION`` auto / fp32 / bf16) says whether the DiT runs under CPU bf16 autocast.
@@ -29,6 +32,7 @@ library at import time (it must run before torch loads) and nothing of cogrobot 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import platform
@@ -48,6 +52,10 @@ THREADS_ENV = "COGROBOT_THREADS"
 OPENMP_VARS = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
 COMPILE_ENV = "COGROBOT_COMPILE"
 COMPILE_MODES = ("auto", "on", "off")
+#: ``auto`` for a job of a known number of plans (:func:`planned_compile`): the DiT compiles from the first
+#: plan of a job of at least this many, and never in a shorter one. About cogrobot.models.dit's
+#: ``COMPILE_AFTER_S`` (300 s) of eager plans of the default planner (about 1 s a plan at one thread, docs/results.md).
+COMPILE_AFTER_PLANS = 300
 PRECISION_ENV = "COGROBOT_PRECISION"
 PRECISIONS = ("auto", "fp32", "bf16")
 
@@ -276,6 +284,31 @@ def compile_mode(mode: str | None = None) -> str:
     if value not in COMPILE_MODES:
         raise ValueError(f"compile mode {value!r}: expected one of {', '.join(COMPILE_MODES)}")
     return value
+
+
+def planned_compile(plans: int, mode: str | None = None) -> str:
+    """``on`` or ``off`` for a job that will run about ``plans`` plans: the mode given or set, and for ``auto``
+    ``on`` from :data:`COMPILE_AFTER_PLANS` plans up. Decided once for the whole job, so that every plan runs
+    the same kernels whatever the machine's speed, the order of the episodes or the workers."""
+    value = compile_mode(mode)
+    if value != "auto":
+        return value
+    return "on" if plans >= COMPILE_AFTER_PLANS else "off"
+
+
+@contextlib.contextmanager
+def compiling(mode: str):
+    """Run the block under compile mode ``mode`` (:data:`COMPILE_MODES`), then put back what was set."""
+    value = compile_mode(mode)
+    saved = os.environ.get(COMPILE_ENV)
+    os.environ[COMPILE_ENV] = value
+    try:
+        yield value
+    finally:
+        if saved is None:
+            os.environ.pop(COMPILE_ENV, None)
+        else:
+            os.environ[COMPILE_ENV] = saved
 
 
 def bf16_autocast() -> bool:

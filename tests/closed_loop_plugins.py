@@ -3,7 +3,8 @@
 Worker processes load plugins by module name (``Registry(builtins=(..., "closed_loop_plugins"))``),
 so these live in an importable module rather than inside a test file. ``push-line``: the action's
 first joint moves the state, success once it passes 1.0; ``crash_on`` env seeds end the process in
-``reset`` (only ever used in worker processes). ``push-forward``: pushes qpos[0] up by 0.15 a step.
+``reset`` (only ever used in worker processes); ``expect_compile`` fails episodes run under another DiT
+compile mode. ``push-forward``: pushes qpos[0] up by 0.15 a step.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ class PushLine(Simulator):
         task: str = Field("push", description="The one task.")
         crash_on: list[int] = Field([], description="Env seeds whose reset ends the process (exit code 3).")
         fail_init: bool = Field(False, description="Raise a ConfigError when built.")
+        expect_compile: str | None = Field(
+            None, description="Fail each episode (at reset) unless COGROBOT_COMPILE is this there (on / off)."
+        )
 
     def __init__(self, config=None):
         super().__init__(config)
@@ -46,6 +50,9 @@ class PushLine(Simulator):
     def reset(self, seed: int) -> Observation:
         if seed in self.config.crash_on:
             os._exit(3)
+        seen = os.environ.get("COGROBOT_COMPILE")
+        if self.config.expect_compile is not None and seen != self.config.expect_compile:
+            raise RuntimeError(f"COGROBOT_COMPILE is {seen!r} in this episode, not {self.config.expect_compile!r}")
         self.q = np.zeros(14, np.float32)
         self.q[0] = (seed % 7) / 10
         return self._obs()

@@ -249,6 +249,38 @@ def test_a_crashed_worker_fails_its_episode_and_the_rest_go_on(tmp_path):
     assert [e for e in serial["episodes_detail"] if e["env_seed"] != 1000] == list(by_env.values())
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_every_episode_runs_under_the_compile_mode_decided_before_the_first(workers, tmp_path, monkeypatch):
+    """The parent decides the DiT's compile mode once (a switch mid-evaluation made session 12's episodes depend on
+    the machine's load); workers follow it whatever environment their fork server started with; eval.json says."""
+    from types import SimpleNamespace
+
+    from cogrobot import checkpoint
+    from cogrobot.control.closed_loop import EvalSpec
+    from cogrobot.control.trained import evaluate_trained
+
+    registry = _registry()
+    checkpoint.save(registry.build("policy", "push-forward"), tmp_path / "policy")
+    cfg = ClosedLoopConfig(seeds=2, runs=2, max_steps=12, animations=0, first_env_seed=0)
+    for mode, expected in (("on", "on"), (None, "off")):  # set by --compile; auto, with a policy that never plans
+        if mode is None:
+            monkeypatch.delenv("COGROBOT_COMPILE", raising=False)
+        else:
+            monkeypatch.setenv("COGROBOT_COMPILE", mode)
+        summary, _ = evaluate_trained(registry, "push-line", {"expect_compile": expected}, tmp_path / "policy", None,
+                                      cfg, tmp_path / f"eval-{expected}", workers=workers, progress=False)  # fmt: skip
+        assert summary["compile"] == expected and summary["successes"] == 4, summary["failures"]
+    monkeypatch.delenv("COGROBOT_COMPILE", raising=False)
+    # auto: from the most plans the evaluation can make, seeds x runs x ceil(max_steps / replan_every)
+    goal, video = SimpleNamespace(uses_goal=True), EvalSpec("push-line", {}, "p", "runs/video")
+    big = ClosedLoopConfig(seeds=10, runs=10, max_steps=300, replan_every=16)  # 1900 plans
+    small = ClosedLoopConfig(seeds=2, runs=2, max_steps=300, replan_every=16)  # 76
+    assert video.planned_compile(big, goal) == "on" and video.planned_compile(small, goal) == "off"
+    assert EvalSpec("push-line", {}, "p", "oracle").planned_compile(big, goal) == "off", "the oracle samples no DiT"
+    assert video.planned_compile(big, SimpleNamespace(uses_goal=False)) == "off", "a goal-free policy never plans"
+    assert EvalSpec("push-line", {}, "p", "runs/video", compile="off").planned_compile(big, goal) == "off"
+
+
 def test_workers_that_keep_crashing_fail_the_remaining_episodes(tmp_path):
     from cogrobot import checkpoint
     from cogrobot.control.closed_loop import EvalSpec

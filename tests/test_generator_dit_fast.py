@@ -244,9 +244,9 @@ def test_auto_compiles_a_training_only_once_it_has_run_long_enough(compile_mode,
     _, new = pair()
     text, mask = inputs()[2:4]
     assert not new.eval().prepare(text, mask).compiled  # sampling: eager until it has run long enough
-    new._eager_sample_s = 1e9
+    new._eager_evaluations = dit_module.COMPILE_AFTER_EVALUATIONS
     assert new.prepare(text, mask).compiled
-    new._eager_sample_s = 0.0
+    new._eager_evaluations = 0
     new.train()
     monkeypatch.setattr(dit_module, "COMPILE_AFTER_S", 3600.0)
     assert not new.prepare(text, mask).compiled and not new.prepare(text, mask).compiled

@@ -155,6 +155,31 @@ def test_a_killed_build_continues_where_it_stopped(tmp_path):
     assert build(eps, out, again)["planned_now"] == 0 and again.calls == 0  # complete: nothing to do
 
 
+def test_every_plan_of_a_cache_runs_under_one_compile_mode_from_all_of_its_plans(tmp_path, monkeypatch):
+    from cogrobot import runtime
+
+    class ModePlanner(CodePlanner):
+        def plan(self, frame, instruction, step):
+            plan = super().plan(frame, instruction, step)
+            self.modes.append(runtime.compile_mode())
+            return plan
+
+    monkeypatch.delenv(runtime.COMPILE_ENV, raising=False)
+    monkeypatch.setattr(runtime, "COMPILE_AFTER_PLANS", 10)  # the cache below makes 4 + 3 + 3 plans
+    eps = write_episodes(tmp_path / "eps", (13, 10, 9))
+    first = ModePlanner(fail_after=5)
+    first.modes = []
+    with pytest.raises(KeyboardInterrupt):
+        build(eps, tmp_path / "cache", first)
+    rest = ModePlanner()
+    rest.modes = []
+    summary = build(eps, tmp_path / "cache", rest)
+    assert first.modes == ["on"] * 5 and rest.modes == ["on"] * 6, "the resumed run's 6 plans too: all 10 count"
+    assert summary["compile"] == "on" and runtime.compile_mode() == "auto", "put back afterwards"
+    monkeypatch.setattr(runtime, "COMPILE_AFTER_PLANS", 11)
+    assert build(eps, tmp_path / "other")["compile"] == "off"
+
+
 KILLER = """
 import os, signal, sys
 import numpy as np

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 import torch
@@ -93,6 +94,22 @@ def test_compile_mode(policy):
     policy.setenv(runtime.COMPILE_ENV, "sometimes")
     with pytest.raises(ValueError, match="auto, on, off"):
         runtime.compile_mode()
+
+
+def test_a_job_of_known_plans_decides_its_compile_mode_once(policy):
+    policy.delenv(runtime.COMPILE_ENV, raising=False)
+    n = runtime.COMPILE_AFTER_PLANS
+    assert runtime.planned_compile(n - 1) == "off" and runtime.planned_compile(n) == "on"
+    assert runtime.planned_compile(10**6, "off") == "off" and runtime.planned_compile(0, "on") == "on"
+    with runtime.compiling("on") as mode:
+        assert mode == "on" and runtime.compile_mode() == "on" and runtime.planned_compile(0) == "on"
+    assert runtime.COMPILE_ENV not in os.environ, "put back: it was not set"
+    policy.setenv(runtime.COMPILE_ENV, "off")
+    with pytest.raises(RuntimeError), runtime.compiling("on"):
+        raise RuntimeError("a failing block")
+    assert os.environ[runtime.COMPILE_ENV] == "off"
+    with pytest.raises(ValueError, match="auto, on, off"), runtime.compiling("later"):
+        pass
 
 
 def test_cli_threads_and_compile_options_hold_for_the_command_only(policy, tmp_path):

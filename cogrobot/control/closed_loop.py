@@ -73,6 +73,20 @@ class EvalSpec:
     frame_interval: int = 2
     # 'policy' (the policy's own setting), 'off' (receding horizon) or ACT's m: policy.control.controller_for
     temporal_ensemble: float | str = "policy"
+    # the DiT's compile mode for every plan of the evaluation (cogrobot.runtime.COMPILE_MODES; see planned_compile)
+    compile: str = "auto"
+
+    def planned_compile(self, cfg: ClosedLoopConfig, policy) -> str:
+        """``on`` or ``off`` for all of the evaluation ``cfg`` of ``policy``: decided once from the most plans it can
+        make (:func:`cogrobot.runtime.planned_compile`), so that an episode's actions are a function of its seed
+        alone, not of the machine's load, the episodes before it or the workers. No video planner: no plans."""
+        from cogrobot import runtime
+        from cogrobot.control.planner import plans_video
+
+        plans = 0
+        if policy.uses_goal and plans_video(self.planner_spec):
+            plans = cfg.seeds * cfg.runs * -(-cfg.max_steps // cfg.replan_every)
+        return runtime.planned_compile(plans, None if self.compile == "auto" else self.compile)
 
     def load_policy(self, registry):
         from cogrobot.rundir import load_policy

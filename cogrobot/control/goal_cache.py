@@ -10,7 +10,9 @@ the closed loop shows it its observations. The folder's layout, and how training
 are in :mod:`cogrobot.policy.goals` (the policy reads the cache; only this module runs the planner).
 
 - **Deterministic**: plan (episode, step) samples with noise seed :func:`plan_seed` ``(seed, name,
-  step)``, so a plan does not depend on which plans were made before it in this process.
+  step)``, and every plan of a cache runs under one compile mode decided from the cache's number of plans
+  (:func:`cogrobot.runtime.planned_compile`; the summary records it), so a plan does not depend on which
+  plans were made before it in this process, nor on the machine's speed.
 - **Resumable**: each episode's plans are written atomically, then its manifest entry; a killed run
   rerun with the same arguments skips the episodes already listed and continues.
 - **Keyed**: the manifest's ``planner_key`` digests the planner's model files (config.json +
@@ -35,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from cogrobot import runtime
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.policy import goals as G
 
@@ -168,34 +171,37 @@ def plan_episodes(
         log(f"[goals] {len(kept)} of {len(names)} episodes already planned in {out}; {len(todo)} to go")
     bad = BadEpisodes(strict)  # as every command that reads episodes: skip and list (strict: stop)
     plans_made, bar = 0, tqdm(total=len(todo), desc="goal cache", unit="ep", disable=not (progress and todo))
-    try:
-        for name, path in todo:
-            try:
-                frames, ep = read_frames(path, camera, lambda length: _wanted(planner, length, every))
-            except DataError as exc:
-                bad.skip(name, exc)
-                log(f"[goals] skipped {name}: {exc}")
+    # one compile mode for the whole cache, from all of its plans: a resumed cache plans as an uninterrupted one
+    compile_mode = runtime.planned_compile(_plans(paths, every))
+    with runtime.compiling(compile_mode):
+        try:
+            for name, path in todo:
+                try:
+                    frames, ep = read_frames(path, camera, lambda length: _wanted(planner, length, every))
+                except DataError as exc:
+                    bad.skip(name, exc)
+                    log(f"[goals] skipped {name}: {exc}")
+                    bar.update(1)
+                    continue
+                steps = np.arange(0, len(ep), every)
+                at = dict(zip(_wanted(planner, len(ep), every).tolist(), frames))  # step -> frame
+                rgb, flow = [], []
+                for step in steps.tolist():
+                    planner.reset(plan_seed(seed, name, step), None)  # a VideoPlanner reseeds its noise, forgets frames
+                    for s in planner.history_steps(step).tolist():  # the episode's own earlier frames, if it sees any
+                        planner.observe(at[s], s)
+                    plan = planner.plan(at[step], ep.instruction, step)
+                    rgb.append(plan.frames)
+                    if plan.flow_video is not None:
+                        flow.append(plan.flow_video)
+                plans = G.EpisodePlans(steps, np.stack(rgb), np.stack(flow) if flow else None)
+                rel = G.write_episode(out, name, plans)  # the arrays first, then the entry naming them
+                kept[name] = {"file": rel, "input": inputs[name], "steps": int(len(ep)), "plans": int(len(steps))}
+                G.write_manifest(out, {**base, "episodes": kept})
+                plans_made += len(steps)
                 bar.update(1)
-                continue
-            steps = np.arange(0, len(ep), every)
-            at = dict(zip(_wanted(planner, len(ep), every).tolist(), frames))  # step -> frame
-            rgb, flow = [], []
-            for step in steps.tolist():
-                planner.reset(plan_seed(seed, name, step), None)  # a VideoPlanner reseeds its noise, forgets frames
-                for s in planner.history_steps(step).tolist():  # the episode's own earlier frames, if it sees any
-                    planner.observe(at[s], s)
-                plan = planner.plan(at[step], ep.instruction, step)
-                rgb.append(plan.frames)
-                if plan.flow_video is not None:
-                    flow.append(plan.flow_video)
-            plans = G.EpisodePlans(steps, np.stack(rgb), np.stack(flow) if flow else None)
-            rel = G.write_episode(out, name, plans)  # the arrays first, then the entry naming them
-            kept[name] = {"file": rel, "input": inputs[name], "steps": int(len(ep)), "plans": int(len(steps))}
-            G.write_manifest(out, {**base, "episodes": kept})
-            plans_made += len(steps)
-            bar.update(1)
-    finally:
-        bar.close()
+        finally:
+            bar.close()
     names = [n for n in names if n in kept]
     if not names:
         raise bad.none_usable(episodes)
@@ -213,6 +219,7 @@ def plan_episodes(
         "frame_interval": record["frame_interval"],
         "frames": record["frames"],
         "flow": record["flow"],
+        "compile": compile_mode,
         "seconds": round(seconds, 2),
         "seconds_per_plan": round(seconds / plans_made, 3) if plans_made else None,
         **bad.summary(),
@@ -222,6 +229,19 @@ def plan_episodes(
         f"into {out} in {seconds:.1f} s"
     )
     return summary
+
+
+def _plans(paths: list[Path], every: int) -> int:
+    """How many plans a cache of ``paths`` makes in all (every ``every``-th step of each; unreadable files: none)."""
+    from cogrobot.data.episodes import episode_length
+
+    total = 0
+    for path in paths:
+        try:
+            total += -(-episode_length(path) // every)
+        except (DataError, OSError):
+            continue
+    return total
 
 
 def _wanted(planner, length: int, every: int) -> np.ndarray:

@@ -6,7 +6,9 @@ planner spec: plain values) through a registry loaded like the caller's, and run
 :func:`~cogrobot.control.closed_loop.rollout` on one episode at a time with ``threads`` torch
 threads. Episodes are handed out one by one to whichever worker is idle; results come back with
 their index and :func:`~cogrobot.control.closed_loop.collect` puts them in protocol order, so the
-summary is the serial one: an episode is a function of its env seed alone (tested).
+summary is the serial one: an episode is a function of its env seed alone (tested), given the DiT's
+compile mode, which the parent decides once for all of them (:meth:`EvalSpec.planned_compile`) and each
+worker takes from the spec, not from the fork server's environment.
 
 How workers start: from a fork server (multiprocessing's ``forkserver``), on purpose.
 - Not ``fork`` of the caller: it may hold OpenGL state (robosuite keeps one EGL display per
@@ -84,8 +86,10 @@ def _serve(spec: EvalSpec, cfg: ClosedLoopConfig, threads: int, recipe: tuple, c
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the parent stops us
     # llvmpipe rasterizes in this thread, not in one helper thread per core: a worker is one core's worth of work
     os.environ.setdefault("LP_NUM_THREADS", "0")
+    from cogrobot import runtime
     from cogrobot.registry import Registry
 
+    os.environ[runtime.COMPILE_ENV] = runtime.compile_mode(spec.compile)  # the parent's decision, for every plan
     try:
         with torch_threads(threads):
             registry = Registry(builtins=recipe[0], entry_points=recipe[1], disabled=frozenset(recipe[2]))

@@ -332,12 +332,17 @@ def planner_of(models: VideoModels, *, steps: int | None = None, device: str = "
     )
 
 
+def plans_video(spec: str | None) -> bool:
+    """Whether :func:`load_planner` ``(spec)`` samples video models (a video run), not the oracle or no planner."""
+    return spec not in (None, "", "none", "oracle")
+
+
 def predicts_flow(spec: str | None) -> bool:
     """Whether :func:`load_planner` ``(spec)`` makes plans with a flow video, known without loading a model.
 
     A video run's planner does when the run has a trained text-to-flow model (the SFT baseline has none);
     the oracle and no planner never do.
     """
-    if spec in (None, "", "none", "oracle"):
+    if not plans_video(spec):
         return False
     return RunDir(spec).training("text-to-flow").has_model()

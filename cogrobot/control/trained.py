@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
+from cogrobot import runtime
 from cogrobot.config.evaluation import ClosedLoopConfig
 from cogrobot.control.closed_loop import EvalSpec, collect, evaluate
 from cogrobot.control.parallel import run_episodes, start_server
@@ -34,7 +36,8 @@ def evaluate_trained(
     ``workers`` > 1 runs the episodes in that many processes (:func:`cogrobot.control.parallel.run_episodes`),
     each with ``threads`` torch threads; the per-episode results are those of ``workers=1``.
     ``temporal_ensemble``: ``"policy"`` (the policy's own setting), ``"off"`` (receding horizon) or ACT's m
-    (:func:`cogrobot.policy.control.controller_for`); eval.json records the m used (null: receding horizon).
+    (:func:`cogrobot.policy.control.controller_for`); eval.json records the m used (null: receding horizon), and
+    ``compile``, the DiT's compile mode for all of the plans (:meth:`EvalSpec.planned_compile`).
     """
     from cogrobot.policy.control import ensemble_setting
     from cogrobot.rundir import RunDir
@@ -46,6 +49,7 @@ def evaluate_trained(
     )
     policy = spec.load_policy(registry)  # fails here, before any worker starts, on a bad path or missing planner
     ensemble = ensemble_setting(policy, temporal_ensemble)  # and on a bad temporal-ensembling value
+    spec = replace(spec, compile=spec.planned_compile(cfg, policy))  # one mode for every plan, in every worker
     task = getattr(registry.get("simulator", sim_name).parse_config(sim_params), "task", "default")
     label, kind = spec.planner_label(policy.uses_goal), policy.name
     out = Path(out) if out else RunDir(policy_path).eval_dir(f"{sim_name}-{task}-{label}")
@@ -54,16 +58,17 @@ def evaluate_trained(
         results = run_episodes(spec, cfg, workers, registry, threads=threads)
         summary = collect(results, cfg, out, progress, desc=f"rollouts ({workers} workers)")
     else:
-        sim, make_controller, plan = spec.build(registry, policy)
-        try:
-            summary = evaluate(sim, make_controller, plan, cfg, out, progress, threads=threads)
-        finally:
-            sim.close()
+        with runtime.compiling(spec.compile):
+            sim, make_controller, plan = spec.build(registry, policy)
+            try:
+                summary = evaluate(sim, make_controller, plan, cfg, out, progress, threads=threads)
+            finally:
+                sim.close()
     summary.update(
         policy=str(policy_path), planner=label, policy_type=kind, simulator=sim_name, task=task, workers=workers
     )
     summary.update(replan_every=cfg.replan_every, goal_frame=cfg.goal_frame, max_steps=cfg.max_steps)
-    summary.update(temporal_ensemble=ensemble)
+    summary.update(temporal_ensemble=ensemble, compile=spec.compile)
     write_json(out / "eval.json", summary)
     return summary, out
 

@@ -12,6 +12,7 @@ the weights are never chosen on the episodes that later measure them.
 
 from __future__ import annotations
 
+from cogrobot import runtime
 from cogrobot.config.evaluation import ClosedLoopConfig
 from cogrobot.control.closed_loop import EvalSpec, evaluate
 
@@ -58,11 +59,12 @@ class RolloutValidation:
         self.spec.check_policy(policy, flag="--val-planner")
 
     def __call__(self, policy) -> dict[str, float]:
-        sim, make_controller, plan = self.spec.build(self.registry, policy)
-        try:
-            summary = evaluate(sim, make_controller, plan, self.cfg, out_dir=None, progress=False)
-        finally:
-            sim.close()
+        with runtime.compiling(self.spec.planned_compile(self.cfg, policy)):  # as cogrobot eval: one mode for all
+            sim, make_controller, plan = self.spec.build(self.registry, policy)
+            try:
+                summary = evaluate(sim, make_controller, plan, self.cfg, out_dir=None, progress=False)
+            finally:
+                sim.close()
         return {self.metric: float(summary["success_rate"])}
 
 

@@ -18,8 +18,11 @@ conditioner tokens is computed once (:meth:`VideoDiT.prepare`) and shared by eve
 VideoDiT of a shape, parameters as inputs (state-dict names, EMA and checkpoints are untouched).
 :func:`cogrobot.runtime.compile_mode` decides: ``off``; ``on`` (training and sampling); ``auto``
 (the default) compiles a training once it has spent :data:`COMPILE_AFTER_S` seconds in eager steps,
-and sampling once the model has spent as long in eager evaluations (a closed-loop evaluation plans
-hundreds of times), so a short run never pays the compile and a long one earns it back. A compile that fails warns once
+and sampling once the model has run :data:`COMPILE_AFTER_EVALUATIONS` eager evaluations (counted, not
+timed: a process's samples do not depend on the machine's load), so a short run never pays the compile
+and a long one earns it back. A job that knows its number of plans (``cogrobot eval``, a goal cache)
+sets the mode once for all of them instead (:func:`cogrobot.runtime.planned_compile`): compiled kernels
+round differently (about 1e-5), which can change an action. A compile that fails warns once
 and the process stays eager. On a CPU with native bf16 (AVX512-BF16, AMX) the core runs under bf16
 autocast (:func:`cogrobot.runtime.bf16_autocast`); elsewhere it stays float32.
 """
@@ -51,6 +54,9 @@ PRESETS: dict[str, tuple[int, int, int, int]] = {
 #: fraction s of each later step (0.15-0.2 at one thread), so waiting C / s keeps the total within
 #: twice the best choice made knowing the run's length in advance.
 COMPILE_AFTER_S = 300.0
+#: ``auto`` compile of sampling: eager denoiser evaluations (per model, in this process) after which its
+#: sampling compiles; about COMPILE_AFTER_S of dit-small's at 64 px (about 42 ms each at one thread).
+COMPILE_AFTER_EVALUATIONS = 7000
 #: A gap longer than this between two training steps (validation, a pause) is not counted as training.
 _STEP_GAP_S = 60.0
 _COMPILED: dict = {"fn": None, "failed": None}
@@ -179,7 +185,7 @@ class VideoDiT(nn.Module):
         self.final = FinalLayer(hidden_size, p, out_channels)
         self._last_train_call: float | None = None  # auto compile: when the last training step began
         self._eager_train_s = 0.0  # and the eager training seconds so far
-        self._eager_sample_s = 0.0  # the eager seconds of evaluations outside training (sampling)
+        self._eager_evaluations = 0  # the eager evaluations outside training (sampling) so far
 
     def forward(
         self,
@@ -237,10 +243,8 @@ class VideoDiT(nn.Module):
                     )
             if self.training and torch.is_grad_enabled():
                 return self._core(x, c, context.ctx, context.mask, context.kv)
-            t0 = time.perf_counter()
-            out = self._core(x, c, context.ctx, context.mask, context.kv)
-            self._eager_sample_s += time.perf_counter() - t0
-            return out
+            self._eager_evaluations += 1
+            return self._core(x, c, context.ctx, context.mask, context.kv)
 
     def _core(self, x, c, ctx, mask, kv):
         """Patch embedding, blocks and output layer: the part torch.compile takes (static shapes)."""
@@ -258,8 +262,8 @@ class VideoDiT(nn.Module):
         mode = runtime.compile_mode()
         if mode != "auto":
             return mode == "on"
-        if not (self.training and torch.is_grad_enabled()):  # sampling: its own eager seconds (see run)
-            return self._eager_sample_s >= COMPILE_AFTER_S
+        if not (self.training and torch.is_grad_enabled()):  # sampling: its own eager evaluations (see run)
+            return self._eager_evaluations >= COMPILE_AFTER_EVALUATIONS
         now = time.perf_counter()
         if self._last_train_call is not None and now - self._last_train_call < _STEP_GAP_S:
             self._eager_train_s += now - self._last_train_call
