@@ -3,7 +3,8 @@
 # action error stops improving (val_fraction 0.1, every 500 steps, patience 6), resumable.
 # Usage: [GOALS=CACHE] scripts/results15_policy.sh POLICY [TASK] [SEED]
 #   POLICY: diffusion-policy | goal-diffusion | act | goal-act (ACT, and ACT with a goal image: no diffusion, so no
-#   prediction_type; ACT_CHUNK, default 100 as ACT's paper, their chunk_size); TASK: transfer-cube | two-arm-lift | lift-bag | pull-box
+#   prediction_type; ACT_CHUNK, default 100 as ACT's paper, their chunk_size) | dp3 | dp3-color (DP3 on point clouds
+#   from the demos' depth, xyz or xyz + RGB; two-arm-lift gets robosuite's table box as the workspace); TASK: transfer-cube | two-arm-lift | lift-bag | pull-box
 #   GOALS: a goal cache (cogrobot policy goals) to train goal-diffusion on planner goals; the run dir
 #   then ends in -planner. INIT: a policy run/model folder to start from (--init-from: fine-tuning, e.g. the
 #   real-goal run onto planner goals). TAG: the run dir's suffix (default -planner with GOALS, none without);
@@ -21,15 +22,20 @@ else
   [ -n "$INIT" ] && [ -z "$TAG" ] && { echo "$0: INIT without GOALS needs TAG (a run dir suffix such as -realft), or it would resume $dir itself"; exit 2; }
   dir=$dir${TAG-}
 fi
+pol=$p
 case $p in
   act|goal-act) head=(--set policy.chunk_size=${ACT_CHUNK:-100}) ;;
+  dp3|dp3-color)  # issue 17: DP3 on the demos' depth (point clouds in the world frame, cropped to the task's table)
+    pol=dp3; head=(--set policy.prediction_type=sample)
+    [ $p = dp3-color ] && head+=(--set policy.color=true)
+    [ $t = two-arm-lift ] && head+=(--set 'policy.workspace=[-0.45,-0.7,0.81,0.45,0.7,1.6]') ;;
   *) head=(--set policy.prediction_type=sample) ;;
 esac
 resume=""; ls $dir/train/policy/checkpoints/*/ >/dev/null 2>&1 && resume=--resume
 [ -n "$INIT" ] && [ -z "$resume" ] && extra+=(--init-from $INIT)
 mkdir -p runs/logs
 exec /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 train policy --episodes data/demos/$t --run-dir $dir \
-  --policy $p $resume --steps ${STEPS:-30000} --set seed=$seed "${extra[@]}" \
+  --policy $pol $resume --steps ${STEPS:-30000} --set seed=$seed "${extra[@]}" \
   "${head[@]}" --set train.per_task.policy.batch_size=16 \
   --set policy.val_fraction=0.1 --set train.eval_every=500 --set train.patience=6 --set train.checkpoint_every=500 $EXTRA \
   >> runs/logs/policy-$(basename $dir).log 2>&1
