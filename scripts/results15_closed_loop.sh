@@ -4,7 +4,8 @@
 # intervals and each row's difference to DP paired by seed (the same simulator seeds for every row).
 # Usage: scripts/results15_closed_loop.sh TASK [SEEDS] [RUNS] [ROWS...]
 #   TASK: two-arm-lift | transfer-cube | lift-bag | pull-box (the Realman scene, issue 18); ROWS (default dp flow sft oracle; also act: ACT, ...-act-sSEED;
-#   dp3, dp3-color: DP3 on point clouds, xyz or with colour (issue 17), ...-dp3-sSEED, ...-dp3-color-sSEED; flow-planner: goal-diffusion
+#   dp3, dp3-color: DP3 on point clouds, xyz or with colour (issue 17), ...-dp3-sSEED, ...-dp3-color-sSEED; rdt:
+#   rdt-small on several views, ...-rdt-small-sSEED; flow-planner: goal-diffusion
 #   trained on planner goals, ...-s0-planner, with goals from the flow route; flow-realft: its control, the
 #   real-goal run continued as long on real goals, ...-s0-realft; sft-planner: the policy trained on the SFT
 #   twin's goals, ...-s0-sftgoals, with goals from the SFT twin; flow-goal8: the flow route with
@@ -41,6 +42,7 @@ for row in $rows; do
     act) args="--policy $P/$t-act-$s" ;;
     dp3) args="--policy $P/$t-dp3-$s" ;;
     dp3-color) args="--policy $P/$t-dp3-color-$s" ;;
+    rdt) args="--policy $P/$t-rdt-small-$s" ;;
     act-ft) args="--policy $P/$t-act-$s-ft" ;;
     gact-oracle) args="--policy $P/$t-goal-act-$s-ft --planner oracle --replan-every 16" ;;
     gact-flow) args="--policy $P/$t-goal-act-$s-ft --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
@@ -57,16 +59,16 @@ for row in $rows; do
     flow-augment) args="--policy $P/$t-goal-diffusion-$s-augment --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
     flow-planner-flow) args="--policy $P/$t-goal-diffusion-$s-planner-flow --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
     flow-planner-replan8) args="--policy $P/$t-goal-diffusion-$s-planner --planner $V/conditioner-concat/seed0 --replan-every 8" ;;
-    *) echo "unknown row $row (dp dp3 dp3-color act act-ft gact-oracle gact-flow gact-exact gact-sft flow sft oracle flow-planner flow-realft sft-planner flow-goal8 flow-replan8 flow-augment flow-planner-flow flow-planner-replan8)"; exit 2 ;;
+    *) echo "unknown row $row (dp dp3 dp3-color rdt act act-ft gact-oracle gact-flow gact-exact gact-sft flow sft oracle flow-planner flow-realft sft-planner flow-goal8 flow-replan8 flow-augment flow-planner-flow flow-planner-replan8)"; exit 2 ;;
   esac
   [ -f $O/$row/eval.json ] && { echo "$O/$row: done"; continue; }
   /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 eval $sim $args --seeds $seeds --runs $runs \
     --out $O/$row >> runs/logs/closed-loop-$(basename $O)-$row.log 2>&1 || exit 1
 done
 labels=(); evals=()
-for row in dp dp3 dp3-color act act-ft gact-flow gact-exact gact-sft gact-oracle flow flow-planner flow-planner-flow flow-planner-replan8 flow-realft flow-augment flow-goal8 flow-replan8 sft sft-planner oracle; do
+for row in dp dp3 dp3-color rdt act act-ft gact-flow gact-exact gact-sft gact-oracle flow flow-planner flow-planner-flow flow-planner-replan8 flow-realft flow-augment flow-goal8 flow-replan8 sft sft-planner oracle; do
   [ -f $O/$row/eval.json ] || continue
-  case $row in dp) l=DP;; dp3) l="DP3 (point cloud)";; dp3-color) l="DP3 (point cloud w/ colour)";; act) l="ACT (temporal ensembling)";; act-ft) l="ACT, continued as long as goal-act";; gact-flow) l="CogRobot with goal-act (flow route)";; gact-exact) l="goal-act, exact-flow route";; gact-sft) l="goal-act, SFT goals";; gact-oracle) l="goal-act, oracle goals";; flow) l="CogRobot (flow route)";; flow-planner) l="CogRobot, policy trained on planner goals";; flow-realft) l="CogRobot, policy trained as long on real goals";; sft-planner) l="SFT goals, policy trained on SFT goals";; flow-goal8) l="CogRobot, goal = predicted frame 8";; flow-replan8) l="CogRobot, replan every 8";; flow-augment) l="CogRobot, policy trained as long on augmented real goals";; flow-planner-flow) l="CogRobot, planner-goal policy that sees the predicted flow";; flow-planner-replan8) l="CogRobot, planner-goal policy, replan every 8";; sft) l="SFT goals";; oracle) l="oracle goals";; esac
+  case $row in dp) l=DP;; dp3) l="DP3 (point cloud)";; dp3-color) l="DP3 (point cloud w/ colour)";; rdt) l="RDT-style (multi-view)";; act) l="ACT (temporal ensembling)";; act-ft) l="ACT, continued as long as goal-act";; gact-flow) l="CogRobot with goal-act (flow route)";; gact-exact) l="goal-act, exact-flow route";; gact-sft) l="goal-act, SFT goals";; gact-oracle) l="goal-act, oracle goals";; flow) l="CogRobot (flow route)";; flow-planner) l="CogRobot, policy trained on planner goals";; flow-realft) l="CogRobot, policy trained as long on real goals";; sft-planner) l="SFT goals, policy trained on SFT goals";; flow-goal8) l="CogRobot, goal = predicted frame 8";; flow-replan8) l="CogRobot, replan every 8";; flow-augment) l="CogRobot, policy trained as long on augmented real goals";; flow-planner-flow) l="CogRobot, planner-goal policy that sees the predicted flow";; flow-planner-replan8) l="CogRobot, planner-goal policy, replan every 8";; sft) l="SFT goals";; oracle) l="oracle goals";; esac
   labels+=(--label "$l"); evals+=($O/$row)
 done
 .venv/bin/cogrobot eval-table "${evals[@]}" "${labels[@]}" --baseline "${BASELINE:-DP}" --out $O/table.md

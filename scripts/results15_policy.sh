@@ -4,7 +4,8 @@
 # Usage: [GOALS=CACHE] scripts/results15_policy.sh POLICY [TASK] [SEED]
 #   POLICY: diffusion-policy | goal-diffusion | act | goal-act (ACT, and ACT with a goal image: no diffusion, so no
 #   prediction_type; ACT_CHUNK, default 100 as ACT's paper, their chunk_size) | dp3 | dp3-color (DP3 on point clouds
-#   from the demos' depth, xyz or xyz + RGB; two-arm-lift gets robosuite's table box as the workspace); TASK: transfer-cube | two-arm-lift | lift-bag | pull-box
+#   from the demos' depth, xyz or xyz + RGB; two-arm-lift gets robosuite's table box as the workspace) | rdt-small
+#   (multi-view, on data/demos/TASK-mv: transfer-cube's top and wrist views, two-arm-lift's agentview and eye-in-hands); TASK: transfer-cube | two-arm-lift | lift-bag | pull-box
 #   GOALS: a goal cache (cogrobot policy goals) to train goal-diffusion on planner goals; the run dir
 #   then ends in -planner. INIT: a policy run/model folder to start from (--init-from: fine-tuning, e.g. the
 #   real-goal run onto planner goals). TAG: the run dir's suffix (default -planner with GOALS, none without);
@@ -29,12 +30,20 @@ case $p in
     pol=dp3; head=(--set policy.prediction_type=sample)
     [ $p = dp3-color ] && head+=(--set policy.color=true)
     [ $t = two-arm-lift ] && head+=(--set 'policy.workspace=[-0.45,-0.7,0.81,0.45,0.7,1.6]') ;;
+  rdt-small)  # issue 17: the multi-view baseline on the TASK-mv demos (the same episodes with more cameras)
+    eps=data/demos/$t-mv; head=(--set policy.prediction_type=sample)
+    case $t in
+      transfer-cube) head+=(--set 'policy.extra_views=[top,left_wrist,right_wrist]') ;;
+      two-arm-lift) head+=(--set 'policy.extra_views=[agentview,robot0_eye_in_hand,robot1_eye_in_hand]') ;;
+      *) echo "$0: rdt-small has no views for $t"; exit 2 ;;
+    esac ;;
   *) head=(--set policy.prediction_type=sample) ;;
 esac
+[ -d ${eps:=data/demos/$t} ] || { echo "$0: no demos in $eps"; exit 2; }
 resume=""; ls $dir/train/policy/checkpoints/*/ >/dev/null 2>&1 && resume=--resume
 [ -n "$INIT" ] && [ -z "$resume" ] && extra+=(--init-from $INIT)
 mkdir -p runs/logs
-exec /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 train policy --episodes data/demos/$t --run-dir $dir \
+exec /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 train policy --episodes $eps --run-dir $dir \
   --policy $pol $resume --steps ${STEPS:-30000} --set seed=$seed "${extra[@]}" \
   "${head[@]}" --set train.per_task.policy.batch_size=16 \
   --set policy.val_fraction=0.1 --set train.eval_every=500 --set train.patience=6 --set train.checkpoint_every=500 $EXTRA \
