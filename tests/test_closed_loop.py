@@ -154,6 +154,34 @@ def test_eval_table_from_eval_json(tmp_path):
     assert bad.exit_code != 0 and "--label given 2 times for 1 evaluations" in bad.output
 
 
+def test_eval_table_runs_takes_the_episodes_a_shorter_evaluation_makes(tmp_path):
+    """``eval-table --runs 2`` of a 3 x 4 evaluation is the 3 x 2 evaluation's table (the paper's 20 trials from a
+    10 x 10); more runs than it has, or none, is a one-line error."""
+    from click.testing import CliRunner
+
+    from cogrobot.cli import main
+    from cogrobot.control.closed_loop import first_runs
+    from cogrobot.io import write_json
+
+    def run(runs):
+        cfg = ClosedLoopConfig(seeds=3, runs=runs, max_steps=20, animations=0, first_env_seed=0)
+        summary = evaluate(LineSim(), lambda: StepController("raise"), OraclePlanner(5, 2), cfg, None, progress=False)
+        write_json(tmp_path / f"r{runs}" / "eval.json", {**summary, "task": "push"})  # as cogrobot eval writes it
+        return summary
+
+    big, small = run(4), run(2)
+    cut = first_runs(big, 2)
+    assert 0 < small["successes"] < small["episodes"], "the runs differ: a real check"
+    for key in ("episodes", "successes", "per_seed", "mean", "std", "wilson_95", "failures", "episodes_detail"):
+        assert cut[key] == small[key], key
+    table = CliRunner().invoke(main, ["eval-table", str(tmp_path / "r4"), "--runs", "2"])
+    direct = CliRunner().invoke(main, ["eval-table", str(tmp_path / "r2")])
+    assert table.exit_code == 0 and table.output == direct.output and "(4/6;" in direct.output
+    for bad in ("5", "0"):
+        res = CliRunner().invoke(main, ["eval-table", str(tmp_path / "r4"), "--runs", bad])
+        assert res.exit_code == 2 and f"--runs {bad}, but it has 4 runs of each seed (1..that)" in res.output
+
+
 def test_eval_table_paired_difference_to_a_baseline(tmp_path):
     from click.testing import CliRunner
 

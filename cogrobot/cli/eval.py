@@ -194,20 +194,31 @@ def eval_cmd(
     metavar="LABEL",
     help="Row to compare with: adds each other row's difference to it, paired by seed (matched initial states).",
 )
+@click.option(
+    "--runs",
+    default=None,
+    type=int,
+    metavar="N",
+    help="Only the first N runs of every seed of each EVAL (the episodes 'cogrobot eval --runs N' makes: "
+    "e.g. the paper's 20 trials as runs 0-1 of a 10 x 10) [default: all].",
+)
 @click.option("--out", default=None, type=click.Path(dir_okay=False), help="Also write the table to this file.")
-def eval_table(evals, labels, baseline, out):
+def eval_table(evals, labels, baseline, runs, out):
     """Markdown table of closed-loop success from eval.json files or their folders.
 
     Cells: mean ± std of the per-seed rates in %, successes/episodes and the pooled rate's 95% Wilson
     interval; with --baseline, a second table of differences to that row, paired by seed.
     """
-    from cogrobot.control.closed_loop import read_eval_summary, success_table
+    from cogrobot.control.closed_loop import first_runs, read_eval_summary, success_table
     from cogrobot.core.errors import ConfigError
     from cogrobot.io import write_text
 
     if labels and len(labels) != len(evals):
         raise ConfigError(f"--label given {len(labels)} times for {len(evals)} evaluations; give one per EVAL or none")
-    table = success_table([read_eval_summary(e) for e in evals], list(labels) or None, baseline)
+    summaries = [read_eval_summary(e) for e in evals]
+    if runs is not None:
+        summaries = [first_runs(s, runs, str(e)) for s, e in zip(summaries, evals)]
+    table = success_table(summaries, list(labels) or None, baseline)
     click.echo(table, nl=False)
     if out:
         write_text(out, table)

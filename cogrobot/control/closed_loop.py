@@ -397,6 +397,32 @@ def read_eval_summary(path: str | Path) -> dict:
     return data
 
 
+def first_runs(summary: dict, runs: int, source: str = "eval.json") -> dict:
+    """``summary`` (an eval.json) restricted to runs ``0 .. runs - 1`` of every seed, re-summarised: the episodes
+    (env seeds) an evaluation with ``--runs runs`` makes, e.g. the paper's 20 trials as the first 2 runs of each seed
+    of a 10 x 10. Its actions are that evaluation's too where both ran under one compile mode (``compile``)."""
+    from cogrobot.core.errors import ConfigError
+
+    detail = summary.get("episodes_detail") or []
+    have = {}
+    for e in detail:
+        have[int(e["seed"])] = have.get(int(e["seed"]), 0) + 1
+    if not have:
+        raise ConfigError(f"{source}: no episodes_detail to take runs from")
+    if runs < 1 or runs > min(have.values()):
+        raise ConfigError(f"{source}: --runs {runs}, but it has {min(have.values())} runs of each seed (1..that)")
+    kept = [
+        Rollout(int(e["seed"]), int(e["run"]), int(e["env_seed"]), bool(e["success"]), int(e["steps"]), e["reason"])
+        for e in detail
+        if int(e["run"]) < runs
+    ]
+    for r, e in zip(kept, [e for e in detail if int(e["run"]) < runs]):
+        r.actions_sha1 = e.get("actions_sha1", "")
+    cfg = ClosedLoopConfig(seeds=len(have), runs=runs)
+    # per-stage seconds are not kept per episode: the whole evaluation's stay
+    return {**summary, **summarize_rollouts(kept, cfg), "seconds_per_step": summary.get("seconds_per_step")}
+
+
 __all__ = [
     "ClosedLoopConfig",
     "EvalSpec",
@@ -404,6 +430,7 @@ __all__ = [
     "collect",
     "episode_list",
     "evaluate",
+    "first_runs",
     "paired_by_seed",
     "read_eval_summary",
     "rollout",
