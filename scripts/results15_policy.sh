@@ -23,7 +23,7 @@ else
   [ -n "$INIT" ] && [ -z "$TAG" ] && { echo "$0: INIT without GOALS needs TAG (a run dir suffix such as -realft), or it would resume $dir itself"; exit 2; }
   dir=$dir${TAG-}
 fi
-pol=$p
+pol=$p; eps=data/demos/$t
 case $p in
   act|goal-act) head=(--set policy.chunk_size=${ACT_CHUNK:-100}) ;;
   dp3|dp3-color)  # issue 17: DP3 on the demos' depth (point clouds in the world frame, cropped to the task's table)
@@ -39,7 +39,7 @@ case $p in
     esac ;;
   *) head=(--set policy.prediction_type=sample) ;;
 esac
-[ -d ${eps:=data/demos/$t} ] || { echo "$0: no demos in $eps"; exit 2; }
+[ -d $eps ] || { echo "$0: no demos in $eps"; exit 2; }
 resume=""; ls $dir/train/policy/checkpoints/*/ >/dev/null 2>&1 && resume=--resume
 [ -n "$INIT" ] && [ -z "$resume" ] && extra+=(--init-from $INIT)
 mkdir -p runs/logs

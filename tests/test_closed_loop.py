@@ -172,8 +172,19 @@ def test_eval_table_runs_takes_the_episodes_a_shorter_evaluation_makes(tmp_path)
     big, small = run(4), run(2)
     cut = first_runs(big, 2)
     assert 0 < small["successes"] < small["episodes"], "the runs differ: a real check"
-    for key in ("episodes", "successes", "per_seed", "mean", "std", "wilson_95", "failures", "episodes_detail"):
+    keys = ("episodes", "successes", "success_rate", "per_seed", "mean", "std", "wilson_95", "failures")
+    for key in (*keys, "episodes_detail"):
         assert cut[key] == small[key], key
+    assert cut["first_runs"] == {"runs": 2, "of": 4, "compile_alone": "off"}  # no video planner: no plans
+    shown = ["rollout_seed0_run0.gif", "rollout_seed0_run3.gif"]
+    assert first_runs({**big, "animations": shown}, 2)["animations"] == shown[:1], "only the runs kept"
+    video = {**big, "planner": "video", "max_steps": 20, "replan_every": 8}  # 3 seeds x 4 runs x 3 plans: 36
+    assert first_runs({**video, "compile": "on"}, 2)["first_runs"]["compile_alone"] == "off"
+    write_json(tmp_path / "compiled" / "eval.json", {**video, "task": "push", "compile": "on"})
+    res = CliRunner().invoke(main, ["eval-table", str(tmp_path / "compiled"), "--runs", "2"])
+    assert res.exit_code == 0 and "ran its DiT with compile on; 'cogrobot eval --runs 2' alone would choose off" in (
+        res.output
+    )
     table = CliRunner().invoke(main, ["eval-table", str(tmp_path / "r4"), "--runs", "2"])
     direct = CliRunner().invoke(main, ["eval-table", str(tmp_path / "r2")])
     assert table.exit_code == 0 and table.output == direct.output and "(4/6;" in direct.output
@@ -298,7 +309,16 @@ def test_every_episode_runs_under_the_compile_mode_decided_before_the_first(work
         summary, _ = evaluate_trained(registry, "push-line", {"expect_compile": expected}, tmp_path / "policy", None,
                                       cfg, tmp_path / f"eval-{expected}", workers=workers, progress=False)  # fmt: skip
         assert summary["compile"] == expected and summary["successes"] == 4, summary["failures"]
-    monkeypatch.delenv("COGROBOT_COMPILE", raising=False)
+    # a direct run_episodes caller: its own mode, not the one its fork server may have started with ('on' above)
+    from cogrobot.control.parallel import run_episodes
+
+    for mode in ("off", None):
+        if mode is None:
+            monkeypatch.delenv("COGROBOT_COMPILE", raising=False)
+        else:
+            monkeypatch.setenv("COGROBOT_COMPILE", mode)
+        spec = EvalSpec("push-line", {"expect_compile": "off"}, str(tmp_path / "policy"))
+        assert all(r.success for _, r in run_episodes(spec, cfg, workers, registry)), "every episode under 'off'"
     # auto: from the most plans the evaluation can make, seeds x runs x ceil(max_steps / replan_every)
     goal, video = SimpleNamespace(uses_goal=True), EvalSpec("push-line", {}, "p", "runs/video")
     big = ClosedLoopConfig(seeds=10, runs=10, max_steps=300, replan_every=16)  # 1900 plans

@@ -243,9 +243,17 @@ def test_auto_compiles_a_training_only_once_it_has_run_long_enough(compile_mode,
     compile_mode("auto")
     _, new = pair()
     text, mask = inputs()[2:4]
-    assert not new.eval().prepare(text, mask).compiled  # sampling: eager until it has run long enough
-    new._eager_evaluations = dit_module.COMPILE_AFTER_EVALUATIONS
-    assert new.prepare(text, mask).compiled
+    x, t = inputs()[:2]
+    monkeypatch.setattr(dit_module, "COMPILE_AFTER_EVALUATIONS", 3)  # sampling: eager for its first 3 evaluations
+    new.train()
+    new.run(x, t, new.prepare(text, mask)).sum().backward()  # a training step's evaluation does not count
+    new.eval()
+    with torch.no_grad():
+        for _ in range(3):
+            ctx = new.prepare(text, mask)
+            assert not ctx.compiled
+            new.run(x, t, ctx)
+    assert new._eager_evaluations == 3 and new.prepare(text, mask).compiled  # counted, not timed
     new._eager_evaluations = 0
     new.train()
     monkeypatch.setattr(dit_module, "COMPILE_AFTER_S", 3600.0)

@@ -178,6 +178,17 @@ def test_every_plan_of_a_cache_runs_under_one_compile_mode_from_all_of_its_plans
     assert summary["compile"] == "on" and runtime.compile_mode() == "auto", "put back afterwards"
     monkeypatch.setattr(runtime, "COMPILE_AFTER_PLANS", 11)
     assert build(eps, tmp_path / "other")["compile"] == "off"
+    # a cache resumed under another explicit mode keeps the one it was begun with, and says so
+    monkeypatch.setenv(runtime.COMPILE_ENV, "on")
+    first, logs = ModePlanner(fail_after=5), []
+    first.modes = []
+    with pytest.raises(KeyboardInterrupt):
+        build(eps, tmp_path / "third", first)
+    monkeypatch.setenv(runtime.COMPILE_ENV, "off")
+    rest = ModePlanner()
+    rest.modes = []
+    assert build(eps, tmp_path / "third", rest, log=logs.append)["compile"] == "on" and rest.modes == ["on"] * 6
+    assert any("was begun with compile on: its remaining plans use it too, not off" in m for m in logs)
 
 
 KILLER = """

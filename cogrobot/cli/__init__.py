@@ -90,8 +90,8 @@ class LazyGroup(click.Group):
     "compile_mode",
     type=click.Choice(runtime.COMPILE_MODES),
     default=None,
-    help="torch.compile the DiT: auto (once a training has run long enough to pay for it), on, off "
-    "(also COGROBOT_COMPILE).",
+    help="torch.compile the DiT: auto (a training once it has run long enough to pay for it; eval and policy goals "
+    "decide once from the plans they will make, on from 300), on, off (also COGROBOT_COMPILE).",
 )
 def main(threads, compile_mode):
     """cogrobot: flow-guided video prediction as a bimanual robot policy."""

@@ -200,7 +200,8 @@ def eval_cmd(
     type=int,
     metavar="N",
     help="Only the first N runs of every seed of each EVAL (the episodes 'cogrobot eval --runs N' makes: "
-    "e.g. the paper's 20 trials as runs 0-1 of a 10 x 10) [default: all].",
+    "e.g. the paper's 20 trials as runs 0-1 of a 10 x 10; the same actions where both ran the DiT under one "
+    "compile mode, eval.json's compile) [default: all].",
 )
 @click.option("--out", default=None, type=click.Path(dir_okay=False), help="Also write the table to this file.")
 def eval_table(evals, labels, baseline, runs, out):
@@ -218,6 +219,14 @@ def eval_table(evals, labels, baseline, runs, out):
     summaries = [read_eval_summary(e) for e in evals]
     if runs is not None:
         summaries = [first_runs(s, runs, str(e)) for s, e in zip(summaries, evals)]
+        for s, e in zip(summaries, evals):
+            alone = s["first_runs"]["compile_alone"]
+            if s.get("compile") not in (None, alone):
+                click.echo(
+                    f"note: {e} ran its DiT with compile {s['compile']}; 'cogrobot eval --runs {runs}' alone would "
+                    f"choose {alone} (fewer plans), so its actions could differ in the last bits: give it --compile",
+                    err=True,
+                )
     table = success_table(summaries, list(labels) or None, baseline)
     click.echo(table, nl=False)
     if out:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -33,6 +34,7 @@ from cogrobot.config.evaluation import ClosedLoopConfig
 from cogrobot.control.planner import Planner
 from cogrobot.core import Simulator
 from cogrobot.io import write_json
+from cogrobot.runtime import planned_compile
 
 STAGES = ("flow", "video", "policy", "simulator")
 
@@ -419,8 +421,21 @@ def first_runs(summary: dict, runs: int, source: str = "eval.json") -> dict:
     for r, e in zip(kept, [e for e in detail if int(e["run"]) < runs]):
         r.actions_sha1 = e.get("actions_sha1", "")
     cfg = ClosedLoopConfig(seeds=len(have), runs=runs)
-    # per-stage seconds are not kept per episode: the whole evaluation's stay
-    return {**summary, **summarize_rollouts(kept, cfg), "seconds_per_step": summary.get("seconds_per_step")}
+    out = {**summary, **summarize_rollouts(kept, cfg)}
+    out["seconds_per_step"] = summary.get("seconds_per_step")  # not kept per episode: the whole evaluation's stay
+    out["animations"] = [a for a in summary.get("animations", []) if _run_of(a) is not None and _run_of(a) < runs]
+    # the compile mode 'cogrobot eval --runs runs' would choose under auto (its own plan count), beside the one used
+    plans = 0
+    if summary.get("planner") not in (None, "none", "oracle") and summary.get("max_steps"):
+        plans = len(have) * runs * -(-int(summary["max_steps"]) // int(summary.get("replan_every") or 1))
+    out["first_runs"] = {"runs": runs, "of": min(have.values()), "compile_alone": planned_compile(plans, "auto")}
+    return out
+
+
+def _run_of(animation: str) -> int | None:
+    """The run of an animation file named as write_outputs names them (rollout_seed{s}_run{r}.gif)."""
+    m = re.search(r"_run(\d+)\.", animation)
+    return int(m.group(1)) if m else None
 
 
 __all__ = [

@@ -164,15 +164,20 @@ def plan_episodes(
         for n, e in (manifest or {}).get("episodes", {}).items()
         if n in inputs and e.get("input") == inputs[n] and (out / e["file"]).is_file()
     }
-    base = {"planner_key": planner_key, "planner": record, **settings, "key": None, "complete": False}
+    # one compile mode for the whole cache, from all of its plans, kept in the manifest: a resumed cache plans as
+    # an uninterrupted one (a cache begun before the mode was recorded gets today's decision)
+    compile_mode = (manifest or {}).get("compile") or runtime.planned_compile(_plans(paths, every))
+    asked = runtime.compile_mode()
+    if manifest and manifest.get("compile") and asked != "auto" and asked != compile_mode:
+        log(f"[goals] {out} was begun with compile {compile_mode}: its remaining plans use it too, not {asked}")
+    base = {"planner_key": planner_key, "planner": record, **settings, "compile": compile_mode}
+    base.update(key=None, complete=False)
     G.write_manifest(out, {**base, "episodes": kept})
     todo = [(n, p) for n, p in zip(names, paths) if n not in kept]
     if kept:
         log(f"[goals] {len(kept)} of {len(names)} episodes already planned in {out}; {len(todo)} to go")
     bad = BadEpisodes(strict)  # as every command that reads episodes: skip and list (strict: stop)
     plans_made, bar = 0, tqdm(total=len(todo), desc="goal cache", unit="ep", disable=not (progress and todo))
-    # one compile mode for the whole cache, from all of its plans: a resumed cache plans as an uninterrupted one
-    compile_mode = runtime.planned_compile(_plans(paths, every))
     with runtime.compiling(compile_mode):
         try:
             for name, path in todo:

@@ -35,6 +35,7 @@ import signal
 import traceback
 from collections import deque
 from collections.abc import Iterator
+from dataclasses import replace
 
 from cogrobot.config.evaluation import ClosedLoopConfig
 from cogrobot.control.closed_loop import EvalSpec, Rollout, episode_list, rollout, torch_threads
@@ -89,11 +90,15 @@ def _serve(spec: EvalSpec, cfg: ClosedLoopConfig, threads: int, recipe: tuple, c
     from cogrobot import runtime
     from cogrobot.registry import Registry
 
-    os.environ[runtime.COMPILE_ENV] = runtime.compile_mode(spec.compile)  # the parent's decision, for every plan
     try:
         with torch_threads(threads):
             registry = Registry(builtins=recipe[0], entry_points=recipe[1], disabled=frozenset(recipe[2]))
-            sim, make_controller, planner = spec.build(registry)
+            policy = spec.load_policy(registry)
+            # evaluate_trained decided the mode for every plan; a direct caller's 'auto' is decided here from the
+            # evaluation's plans, alike in every worker, never from the environment the fork server started with
+            os.environ.pop(runtime.COMPILE_ENV, None)
+            os.environ[runtime.COMPILE_ENV] = spec.planned_compile(cfg, policy)
+            sim, make_controller, planner = spec.build(registry, policy)
             controller = make_controller()
     except BaseException as exc:  # noqa: BLE001 - every failure goes back to the parent, which raises it
         _send(conn, ("error", None, (exc, traceback.format_exc())))
@@ -150,6 +155,10 @@ def run_episodes(
     """
     from multiprocessing.connection import wait
 
+    from cogrobot import runtime
+
+    if spec.compile == "auto":  # this process's --compile / COGROBOT_COMPILE, not the fork server's stale one
+        spec = replace(spec, compile=runtime.compile_mode())
     ctx = _context()
     todo = deque((i, seed, run, i < cfg.animations) for i, (seed, run) in enumerate(episode_list(cfg)))
     recipe = registry_recipe(registry)

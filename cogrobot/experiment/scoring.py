@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cogrobot import media
+from cogrobot import media, runtime
 from cogrobot.core import LatentVideoGenerator
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.data.dataset import PreparedDataset, to_uint8
@@ -120,45 +120,46 @@ def score_video_run(
     keep = {k: [] for k in ("ids", "text", "gt", "gt_flow", "gen_flow", "pred")}
     picked = evenly_spaced(len(val), clips)
     shown = set(spread_over_episodes(picked, val.arrays["episode_index"], keep_samples))
-    for i in picked:
-        item = val[i]
-        gt, gt_flow = to_uint8(item["video"][None]), to_uint8(item["flow_video"][None])  # (F, H, W, 3) uint8
-        planner.reset(seed + i, None)
-        _show_history(planner, item)
-        plan = planner.plan(gt[0], item["instruction"], item["start"])
-        mag = float(item["flow_max_mag"])
-        flow_gt = norm.decode(gt_flow, mag)[None]
-        flow_pred = flow_raw = None
-        if plan.flow_video is not None:  # with compositing: zero where the plan keeps frame 0
-            own, pmag = units.normalizer, units.mag(mag)
-            flow_pred = own.decode(planner.static_flow(plan.flow_video), pmag)[None]
-            flow_raw = own.decode(plan.flow_video, pmag)[None] if planner.static_px > 0 else None
-        cid = f"{item['episode']}@{item['start']}"
-        chw = lambda v: np.moveaxis(v, -1, -3)[None]  # noqa: E731  (F, H, W, 3) -> (1, F, 3, H, W)
-        oracle = None
-        if models.video.uses_flow:  # the same clip from the ground-truth flow: what perfect flow would give
-            model_gt = units.redraw(gt_flow, mag, norm)  # on the models' scale, as they read flow
-            from_gt = planner.video_from_flow(gt[0], item["instruction"], model_gt)
-            oracle = chw(planner.composite(from_gt, gt[0], model_gt))
-        recon = None
-        if isinstance(models.video, LatentVideoGenerator):
-            with torch.no_grad():
-                recon = chw(to_uint8(models.video.decode(models.video.encode(item["video"][None]))))
-        generated = chw(plan.generated) if plan.generated is not None else None
-        evaluator.update(
-            chw(plan.frames),
-            chw(gt),
-            flow_pred,
-            flow_gt,
-            [cid],
-            pred_from_gt_flow=oracle,
-            reconstruction=recon,
-            generated=generated,
-            flow_generated=flow_raw,
-        )
-        if i in shown:
-            for k, v in zip(keep, (cid, item["instruction"], gt, gt_flow, plan.flow_video, plan.frames)):
-                keep[k].append(v)
+    with runtime.compiling(runtime.planned_compile(len(picked))):  # one mode for every clip's plans
+        for i in picked:
+            item = val[i]
+            gt, gt_flow = to_uint8(item["video"][None]), to_uint8(item["flow_video"][None])  # (F, H, W, 3) uint8
+            planner.reset(seed + i, None)
+            _show_history(planner, item)
+            plan = planner.plan(gt[0], item["instruction"], item["start"])
+            mag = float(item["flow_max_mag"])
+            flow_gt = norm.decode(gt_flow, mag)[None]
+            flow_pred = flow_raw = None
+            if plan.flow_video is not None:  # with compositing: zero where the plan keeps frame 0
+                own, pmag = units.normalizer, units.mag(mag)
+                flow_pred = own.decode(planner.static_flow(plan.flow_video), pmag)[None]
+                flow_raw = own.decode(plan.flow_video, pmag)[None] if planner.static_px > 0 else None
+            cid = f"{item['episode']}@{item['start']}"
+            chw = lambda v: np.moveaxis(v, -1, -3)[None]  # noqa: E731  (F, H, W, 3) -> (1, F, 3, H, W)
+            oracle = None
+            if models.video.uses_flow:  # the same clip from the ground-truth flow: what perfect flow would give
+                model_gt = units.redraw(gt_flow, mag, norm)  # on the models' scale, as they read flow
+                from_gt = planner.video_from_flow(gt[0], item["instruction"], model_gt)
+                oracle = chw(planner.composite(from_gt, gt[0], model_gt))
+            recon = None
+            if isinstance(models.video, LatentVideoGenerator):
+                with torch.no_grad():
+                    recon = chw(to_uint8(models.video.decode(models.video.encode(item["video"][None]))))
+            generated = chw(plan.generated) if plan.generated is not None else None
+            evaluator.update(
+                chw(plan.frames),
+                chw(gt),
+                flow_pred,
+                flow_gt,
+                [cid],
+                pred_from_gt_flow=oracle,
+                reconstruction=recon,
+                generated=generated,
+                flow_generated=flow_raw,
+            )
+            if i in shown:
+                for k, v in zip(keep, (cid, item["instruction"], gt, gt_flow, plan.flow_video, plan.frames)):
+                    keep[k].append(v)
     return evaluator.result(), keep, models.video_task
 
 
@@ -196,20 +197,21 @@ def score_flow_run(
     shown = {picked[j] for j in evenly_spaced(len(picked), preview_clips)} if preview_clips else set()
     panels = []
     epe, zero, floor, where = [], [], [], []
-    for i in picked:
-        it = ds[i]
-        tokens, mask = encoder.encode([it["instruction"]])
-        video = sample_clip(gen, it, tokens, mask, seed=seed + i, steps=steps)  # one noise seed per clip
-        mag, gt_video = float(it["flow_max_mag"]), it["flow_video"][None]
-        e, z = clip_epe(norm, video, gt_video, mag, units.normalizer, units.mag(mag))
-        epe.append(e)
-        zero.append(z)
-        with torch.no_grad():  # the autoencoder's own error on this flow video: no generator gets below it
-            rec = gen.decode(gen.encode(gt_video)).clamp(-1, 1)
-        floor.append(float(M.epe_per_clip(flow_of(norm, rec, mag), flow_of(norm, gt_video, mag))[0]))
-        where.append((str(it["episode"]), int(it["start"])))
-        if i in shown:
-            panels.append((i, to_uint8(it["video"][None]), to_uint8(it["flow_video"][None]), to_uint8(video)))
+    with runtime.compiling(runtime.planned_compile(len(picked))):  # one mode for every clip's sample
+        for i in picked:
+            it = ds[i]
+            tokens, mask = encoder.encode([it["instruction"]])
+            video = sample_clip(gen, it, tokens, mask, seed=seed + i, steps=steps)  # one noise seed per clip
+            mag, gt_video = float(it["flow_max_mag"]), it["flow_video"][None]
+            e, z = clip_epe(norm, video, gt_video, mag, units.normalizer, units.mag(mag))
+            epe.append(e)
+            zero.append(z)
+            with torch.no_grad():  # the autoencoder's own error on this flow video: no generator gets below it
+                rec = gen.decode(gen.encode(gt_video)).clamp(-1, 1)
+            floor.append(float(M.epe_per_clip(flow_of(norm, rec, mag), flow_of(norm, gt_video, mag))[0]))
+            where.append((str(it["episode"]), int(it["start"])))
+            if i in shown:
+                panels.append((i, to_uint8(it["video"][None]), to_uint8(it["flow_video"][None]), to_uint8(video)))
     diff = [a - b for a, b in zip(epe, zero)]
     result = {
         "run": str(run.root),

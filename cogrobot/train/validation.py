@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from cogrobot import runtime
 from cogrobot.data.dataset import PreparedDataset, to_uint8
 from cogrobot.data.store import FlowNormalizer
 from cogrobot.eval import metrics as M
@@ -113,7 +114,7 @@ def generator_validation(task: str, val: PreparedDataset, table, clips: int, see
                 zero.append(z)
             return {"epe": float(np.mean(epe)), "epe_zero": float(np.mean(zero))}
 
-        return Validation(score, "epe")
+        return Validation(one_mode(score, len(items)), "epe")
 
     def score(gen):
         psnr = []
@@ -122,4 +123,16 @@ def generator_validation(task: str, val: PreparedDataset, table, clips: int, see
             psnr.append(clip_psnr(sample_clip(gen, it, *text(it), seed=seed + k, condition=cond), it["video"][None]))
         return {"psnr": float(np.mean(psnr))}
 
-    return Validation(score, "psnr", lower_is_better=False)
+    return Validation(one_mode(score, len(items)), "psnr", lower_is_better=False)
+
+
+def one_mode(score, samples: int):
+    """``score(gen)`` run under one DiT compile mode for its ``samples`` samples
+    (:func:`cogrobot.runtime.planned_compile`): a validation's score does not depend on how many samples the model
+    drew before it (a resumed training's would differ from an uninterrupted one's)."""
+
+    def scored(gen):
+        with runtime.compiling(runtime.planned_compile(samples)):
+            return score(gen)
+
+    return scored
