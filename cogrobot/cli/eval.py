@@ -169,6 +169,7 @@ def eval_cmd(
                     "failures",
                     "seconds_per_step",
                     "temporal_ensemble",
+                    "compile",
                 )
             },
             indent=1,
