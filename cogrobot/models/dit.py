@@ -276,6 +276,11 @@ def _autocast(x: torch.Tensor):
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=x.device.type == "cpu" and runtime.bf16_autocast())
 
 
+def compile_failure() -> str | None:
+    """Why torch.compile of the DiT failed in this process (it then runs eagerly), or None: no failure so far."""
+    return _COMPILED["failed"]
+
+
 def _compiled_core():
     """``VideoDiT._core`` through torch.compile, made once per process (shapes and modes get their own graphs)."""
     if _COMPILED["fn"] is None:
