@@ -23,7 +23,9 @@ def _ensemble_choice(value: str | None) -> float | str:
 
 
 @click.command("eval")
-@click.option("--sim", "sim_name", required=True, metavar="NAME", help="Simulator plugin, e.g. aloha or robosuite.")
+@click.option(
+    "--sim", "sim_name", required=True, metavar="NAME", help="Simulator plugin, e.g. aloha, robosuite or realman."
+)
 @click.option("--task", default=None, help="Task of the simulator (default: the simulator's default task).")
 @click.option(
     "--policy",

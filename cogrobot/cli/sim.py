@@ -44,7 +44,13 @@ def sim_options(fn):
         help="Simulator config field, e.g. --set robots=[Baxter] or --set camera=top.",
     )(fn)
     fn = click.option("--task", default=None, help="Task of the simulator (default: its default task).")(fn)
-    fn = click.option("--sim", "sim_name", required=True, help="Simulator plugin: robosuite or aloha.")(fn)
+    fn = click.option(
+        "--sim",
+        "sim_name",
+        required=True,
+        metavar="NAME",
+        help="Simulator plugin: robosuite, aloha, realman, or another registered one (cogrobot plugins list).",
+    )(fn)
     return fn
 
 
