@@ -81,3 +81,8 @@ class ClosedLoopConfig(BaseModel):
             "keeps evaluation apart from the seeds demonstrations are made with (cogrobot sim demos counts from 0)."
         ),
     )
+
+    def most_plans(self) -> int:
+        """The most video plans this protocol can make: every episode runs to max_steps, replanning every
+        replan_every steps (an episode that succeeds early makes fewer)."""
+        return self.seeds * self.runs * -(-self.max_steps // self.replan_every)

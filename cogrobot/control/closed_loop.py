@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
+from cogrobot import runtime
 from cogrobot.config.evaluation import ClosedLoopConfig
-from cogrobot.control.planner import Planner
+from cogrobot.control.planner import Planner, plans_video
 from cogrobot.core import Simulator
 from cogrobot.io import write_json
-from cogrobot.runtime import planned_compile
 
 STAGES = ("flow", "video", "policy", "simulator")
 
@@ -82,12 +82,7 @@ class EvalSpec:
         """``on`` or ``off`` for all of the evaluation ``cfg`` of ``policy``: decided once from the most plans it can
         make (:func:`cogrobot.runtime.planned_compile`), so that an episode's actions are a function of its seed
         alone, not of the machine's load, the episodes before it or the workers. No video planner: no plans."""
-        from cogrobot import runtime
-        from cogrobot.control.planner import plans_video
-
-        plans = 0
-        if policy.uses_goal and plans_video(self.planner_spec):
-            plans = cfg.seeds * cfg.runs * -(-cfg.max_steps // cfg.replan_every)
+        plans = cfg.most_plans() if policy.uses_goal and plans_video(self.planner_spec) else 0
         return runtime.planned_compile(plans, None if self.compile == "auto" else self.compile)
 
     def load_policy(self, registry):
@@ -414,21 +409,22 @@ def first_runs(summary: dict, runs: int, source: str = "eval.json") -> dict:
     if runs < 1 or runs > min(have.values()):
         raise ConfigError(f"{source}: --runs {runs}, but it has {min(have.values())} runs of each seed (1..that)")
     kept = [
-        Rollout(int(e["seed"]), int(e["run"]), int(e["env_seed"]), bool(e["success"]), int(e["steps"]), e["reason"])
+        Rollout(
+            int(e["seed"]), int(e["run"]), int(e["env_seed"]), bool(e["success"]), int(e["steps"]), e["reason"],
+            actions_sha1=e.get("actions_sha1", ""),
+        )
         for e in detail
         if int(e["run"]) < runs
-    ]
-    for r, e in zip(kept, [e for e in detail if int(e["run"]) < runs]):
-        r.actions_sha1 = e.get("actions_sha1", "")
-    cfg = ClosedLoopConfig(seeds=len(have), runs=runs)
+    ]  # fmt: skip
+    protocol = {k: int(summary[k]) for k in ("max_steps", "replan_every") if summary.get(k)}
+    cfg = ClosedLoopConfig(seeds=len(have), runs=runs, **protocol)
     out = {**summary, **summarize_rollouts(kept, cfg)}
     out["seconds_per_step"] = summary.get("seconds_per_step")  # not kept per episode: the whole evaluation's stay
-    out["animations"] = [a for a in summary.get("animations", []) if _run_of(a) is not None and _run_of(a) < runs]
+    out["animations"] = [a for a in summary.get("animations", []) if (r := _run_of(a)) is not None and r < runs]
     # the compile mode 'cogrobot eval --runs runs' would choose under auto (its own plan count), beside the one used
-    plans = 0
-    if summary.get("planner") not in (None, "none", "oracle") and summary.get("max_steps"):
-        plans = len(have) * runs * -(-int(summary["max_steps"]) // int(summary.get("replan_every") or 1))
-    out["first_runs"] = {"runs": runs, "of": min(have.values()), "compile_alone": planned_compile(plans, "auto")}
+    plans = cfg.most_plans() if plans_video(summary.get("planner")) and "max_steps" in protocol else 0
+    alone = runtime.planned_compile(plans, "auto")
+    out["first_runs"] = {"runs": runs, "of": min(have.values()), "compile_alone": alone}
     return out
 
 

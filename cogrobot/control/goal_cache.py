@@ -170,8 +170,14 @@ def plan_episodes(
     asked = runtime.compile_mode()
     if manifest and manifest.get("compile") and asked != "auto" and asked != compile_mode:
         log(f"[goals] {out} was begun with compile {compile_mode}: its remaining plans use it too, not {asked}")
-    base = {"planner_key": planner_key, "planner": record, **settings, "compile": compile_mode}
-    base.update(key=None, complete=False)
+    base = {
+        "planner_key": planner_key,
+        "planner": record,
+        **settings,
+        "compile": compile_mode,
+        "key": None,
+        "complete": False,
+    }
     G.write_manifest(out, {**base, "episodes": kept})
     todo = [(n, p) for n, p in zip(names, paths) if n not in kept]
     if kept:
