@@ -4,6 +4,8 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.stamp-install
+# The free disk (GB) a fresh install needs: torch with its CUDA libraries is 7.7 GB installed.
+INSTALL_GB ?= 9
 CHROMIUM := $(VENV)/.stamp-chromium
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo -n)
 export MUJOCO_GL ?= egl
@@ -14,6 +16,9 @@ export TOKENIZERS_PARALLELISM := false
 
 $(STAMP): pyproject.toml constraints.txt plugins_contrib/cogrobot-film/pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	@free=$$(df -Pk $(VENV) | awk 'NR == 2 {print int($$4 / 1048576)}'); \
+	if ! $(BIN)/python -c "import torch" 2>/dev/null && [ "$$free" -lt $(INSTALL_GB) ]; then \
+		echo "make: a fresh install into $(VENV) needs about $(INSTALL_GB) GB free on its disk; $$free GB is free (df -h $(VENV))"; exit 1; fi
 	@echo "installing cogrobot and its pinned dependencies into $(VENV) (log: $(VENV)/install.log)"
 	@echo "  a fresh install downloads several GB of wheels (torch with its CUDA libraries; 7.7 GB installed)"
 	@echo "  and takes about 6 minutes, silently; to watch it: tail -f $(VENV)/install.log"
