@@ -53,8 +53,8 @@ OPENMP_VARS = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOC
 COMPILE_ENV = "COGROBOT_COMPILE"
 COMPILE_MODES = ("auto", "on", "off")
 #: ``auto`` for a job of a known number of plans (:func:`planned_compile`): the DiT compiles from the first
-#: plan of a job of at least this many, and never in a shorter one. About cogrobot.models.dit's
-#: ``COMPILE_AFTER_S`` (300 s) of eager plans of the default planner (about 1 s a plan at one thread, docs/results.md).
+#: plan of a job of at least this many, and never in a shorter one: about the 300 s of eager work after which
+#: cogrobot.models.dit compiles under ``auto`` (about 1 s a plan of the default planner at one thread, docs/results.md).
 COMPILE_AFTER_PLANS = 300
 PRECISION_ENV = "COGROBOT_PRECISION"
 PRECISIONS = ("auto", "fp32", "bf16")

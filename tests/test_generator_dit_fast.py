@@ -254,13 +254,14 @@ def test_auto_compiles_a_training_only_once_it_has_run_long_enough(compile_mode,
             assert not ctx.compiled
             new.run(x, t, ctx)
     assert new._eager_evaluations == 3 and new.prepare(text, mask).compiled  # counted, not timed
-    new._eager_evaluations = 0
+    assert new._eager_train_macs == new.train_macs(text.shape[0], text.shape[1])  # the training step above
+    new._eager_evaluations, new._eager_train_macs = 0, 0.0
     new.train()
-    monkeypatch.setattr(dit_module, "COMPILE_AFTER_S", 3600.0)
-    assert not new.prepare(text, mask).compiled and not new.prepare(text, mask).compiled
-    monkeypatch.setattr(dit_module, "COMPILE_AFTER_S", 1.0)
-    new._eager_train_s = 1.0
-    assert new.prepare(text, mask).compiled
+    step = new.train_macs(text.shape[0], text.shape[1])  # one training step's work, counted as it runs eagerly
+    assert step > 0 and new.train_macs(2 * text.shape[0], text.shape[1]) == 2 * step
+    monkeypatch.setattr(dit_module, "COMPILE_AFTER_TRAIN_MACS", 2.5 * step)  # eager for 3 steps, then compiled
+    assert [new.prepare(text, mask).compiled for _ in range(5)] == [False, False, False, True, True]
+    assert new._eager_train_macs == 3 * step  # work, not seconds: the same switch on any machine and load
     with torch.no_grad():  # an evaluation inside a training counts as sampling: eager so far
         assert not new.prepare(text, mask).compiled
     compile_mode("off")

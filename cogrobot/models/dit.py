@@ -17,19 +17,19 @@ conditioner tokens is computed once (:meth:`VideoDiT.prepare`) and shared by eve
 (:meth:`VideoDiT._core`) run eagerly or through ``torch.compile`` (Inductor), one graph for every
 VideoDiT of a shape, parameters as inputs (state-dict names, EMA and checkpoints are untouched).
 :func:`cogrobot.runtime.compile_mode` decides: ``off``; ``on`` (training and sampling); ``auto``
-(the default) compiles a training once it has spent :data:`COMPILE_AFTER_S` seconds in eager steps,
-and sampling once the model has run :data:`COMPILE_AFTER_EVALUATIONS` eager evaluations (counted, not
-timed: a process's samples do not depend on the machine's load), so a short run never pays the compile
-and a long one earns it back. A job that knows its number of plans (``cogrobot eval``, a goal cache)
-sets the mode once for all of them instead (:func:`cogrobot.runtime.planned_compile`): compiled kernels
-round differently (about 1e-5), which can change an action. A compile that fails warns once
+(the default) compiles a training once it has done :data:`COMPILE_AFTER_TRAIN_MACS` multiply-adds in
+eager steps, and sampling once the model has run :data:`COMPILE_AFTER_EVALUATIONS` eager evaluations
+(both counted, not timed: a process's numbers do not depend on the machine's load), so a short run
+never pays the compile and a long one earns it back. A job that knows its number of plans
+(``cogrobot eval``, a goal cache) sets the mode once for all of them instead
+(:func:`cogrobot.runtime.planned_compile`): compiled kernels round differently (about 1e-5), which can
+change an action. A compile that fails warns once
 and the process stays eager. On a CPU with native bf16 (AVX512-BF16, AMX) the core runs under bf16
 autocast (:func:`cogrobot.runtime.bf16_autocast`); elsewhere it stays float32.
 """
 
 from __future__ import annotations
 
-import time
 import warnings
 from dataclasses import dataclass
 
@@ -49,16 +49,16 @@ PRESETS: dict[str, tuple[int, int, int, int]] = {
 }
 
 
-#: ``auto`` compile: seconds of eager training steps (per model, in this process) after which the
-#: training compiles. Ski rental: compiling costs C (about 30-80 s on a 2-core Xeon) and saves a
-#: fraction s of each later step (0.15-0.2 at one thread), so waiting C / s keeps the total within
-#: twice the best choice made knowing the run's length in advance.
-COMPILE_AFTER_S = 300.0
+#: ``auto`` compile: multiply-adds of eager training steps (per model, in this process; :meth:`VideoDiT.train_macs`)
+#: after which the training compiles. Ski rental: compiling costs C (about 30-80 s on a 2-core Xeon) and saves
+#: a fraction s of each later step (0.15-0.2 at one thread), so waiting C / s (about 300 s) keeps the total
+#: within twice the best choice made knowing the run's length in advance. Counted in work rather than seconds
+#: so that when a run switches does not depend on the machine's load: 1.5e13 is about 330 steps of dit-small
+#: at 64 px, batch 8 (45.6 GMAC and 0.87 s a step eager at one thread on a 2-core EPYC, 300 s).
+COMPILE_AFTER_TRAIN_MACS = 1.5e13
 #: ``auto`` compile of sampling: eager denoiser evaluations (per model, in this process) after which its
-#: sampling compiles; about COMPILE_AFTER_S of dit-small's at 64 px (about 42 ms each at one thread).
+#: sampling compiles; about 300 s of dit-small's at 64 px (about 42 ms each at one thread).
 COMPILE_AFTER_EVALUATIONS = 7000
-#: A gap longer than this between two training steps (validation, a pause) is not counted as training.
-_STEP_GAP_S = 60.0
 _COMPILED: dict = {"fn": None, "failed": None}
 
 
@@ -183,8 +183,7 @@ class VideoDiT(nn.Module):
         self.text_pool = nn.Sequential(nn.SiLU(), nn.Linear(hidden_size, hidden_size))
         self.blocks = nn.ModuleList(DiTBlock(hidden_size, heads, mlp_ratio) for _ in range(depth))
         self.final = FinalLayer(hidden_size, p, out_channels)
-        self._last_train_call: float | None = None  # auto compile: when the last training step began
-        self._eager_train_s = 0.0  # and the eager training seconds so far
+        self._eager_train_macs = 0.0  # auto compile: the eager training steps' multiply-adds so far
         self._eager_evaluations = 0  # the eager evaluations outside training (sampling) so far
 
     def forward(
@@ -204,7 +203,7 @@ class VideoDiT(nn.Module):
 
         ``cache_kv`` also computes every block's context keys/values (for a sampling loop, under no_grad).
         """
-        compiled = self._use_compiled()
+        compiled = self._use_compiled(text.shape[0], text.shape[1] + (0 if tokens is None else tokens.shape[1]))
         txt = self.text_proj(text)  # (B, L, D)
         m = text_mask.to(txt.dtype)[..., None]
         pooled = (txt * m).sum(1) / m.sum(1).clamp_min(1.0)  # (B, D)
@@ -255,8 +254,17 @@ class VideoDiT(nn.Module):
         x = self.final(x, c)  # (B, N, p*p*Cout)
         return unpatchify(x, self.out_channels, f, h, w, self.patch)  # (B, Cout, F, H, W)
 
-    def _use_compiled(self) -> bool:
-        """Whether this call runs the compiled core (see the module docstring for the policy)."""
+    def train_macs(self, batch: int, context: int) -> float:
+        """About the multiply-adds of one training step (forward and backward, 3x the forward) of ``batch``
+        samples with ``context`` text and conditioner tokens: the blocks' linear layers on every video token
+        and their attention over video and context keys."""
+        n, d = self.pos.shape[1], self.pos.shape[2]
+        linear = sum(m.weight.numel() for m in self.blocks.modules() if isinstance(m, nn.Linear))
+        return 3.0 * batch * (n * linear + len(self.blocks) * 2 * n * (n + context) * d)
+
+    def _use_compiled(self, batch: int, context: int) -> bool:
+        """Whether this call (``batch`` samples, ``context`` tokens) runs the compiled core (see the module
+        docstring for the policy)."""
         if _COMPILED["failed"] is not None:
             return False
         mode = runtime.compile_mode()
@@ -264,11 +272,10 @@ class VideoDiT(nn.Module):
             return mode == "on"
         if not (self.training and torch.is_grad_enabled()):  # sampling: its own eager evaluations (see run)
             return self._eager_evaluations >= COMPILE_AFTER_EVALUATIONS
-        now = time.perf_counter()
-        if self._last_train_call is not None and now - self._last_train_call < _STEP_GAP_S:
-            self._eager_train_s += now - self._last_train_call
-        self._last_train_call = now
-        return self._eager_train_s >= COMPILE_AFTER_S
+        if self._eager_train_macs >= COMPILE_AFTER_TRAIN_MACS:
+            return True
+        self._eager_train_macs += self.train_macs(batch, context)  # this step runs eagerly
+        return False
 
 
 def _autocast(x: torch.Tensor):
