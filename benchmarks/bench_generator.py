@@ -192,7 +192,7 @@ def train_speed(args) -> dict:
     """
     import torch
 
-    from cogrobot.models import dit as dit_module
+    from cogrobot import runtime
 
     models, losses, info = _denoisers(args)
     modes = [f"ours_{m}" for m in args.modes] + (["cogvideox"] if args.compare else [])
@@ -241,7 +241,7 @@ def train_speed(args) -> dict:
         "peak_gflops": flop / min(out["gemm"]["wall"]) / 1e9,
         "peak_gflops_per_core": flop / min(out["gemm"]["cpu"]) / 1e9,
     }
-    res = {**info, "peak": peak, "compile_failed": dit_module._COMPILED["failed"]}
+    res = {**info, "peak": peak, "compile_failed": runtime.compile_failure()}
     for m in modes:
         name = m.split("_")[0]
         wall, cpu = statistics.median(out[m]["wall"]), statistics.median(out[m]["cpu"])

@@ -296,6 +296,20 @@ def planned_compile(plans: int, mode: str | None = None) -> str:
     return "on" if plans >= COMPILE_AFTER_PLANS else "off"
 
 
+#: Why torch.compile failed in this process (then everything that would compile runs eagerly); None: no failure.
+_COMPILE_FAILURE: dict[str, str | None] = {"why": None}
+
+
+def note_compile_failure(why: str) -> None:
+    """Record that torch.compile failed in this process (``why``: the exception's type and first line)."""
+    _COMPILE_FAILURE["why"] = why
+
+
+def compile_failure() -> str | None:
+    """Why torch.compile failed in this process (the work then ran eagerly), or None: no failure so far."""
+    return _COMPILE_FAILURE["why"]
+
+
 @contextlib.contextmanager
 def compiling(mode: str):
     """Run the block under compile mode ``mode`` (:data:`COMPILE_MODES`), then put back what was set."""

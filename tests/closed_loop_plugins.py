@@ -4,7 +4,8 @@ Worker processes load plugins by module name (``Registry(builtins=(..., "closed_
 so these live in an importable module rather than inside a test file. ``push-line``: the action's
 first joint moves the state, success once it passes 1.0; ``crash_on`` env seeds end the process in
 ``reset`` (only ever used in worker processes); ``expect_compile`` fails episodes run under another DiT
-compile mode. ``push-forward``: pushes qpos[0] up by 0.15 a step.
+compile mode; ``compile_fails`` records a failed torch.compile in the process at each reset, as the DiT does.
+``push-forward``: pushes qpos[0] up by 0.15 a step.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import numpy as np
 import torch
 from pydantic import Field
 
+from cogrobot import runtime
 from cogrobot.core import ComponentConfig, GoalPolicy, Observation, Simulator
 from cogrobot.core.errors import ConfigError
 from cogrobot.hookspecs import hookimpl
@@ -33,6 +35,7 @@ class PushLine(Simulator):
         expect_compile: str | None = Field(
             None, description="Fail each episode (at reset) unless COGROBOT_COMPILE is this there (on / off)."
         )
+        compile_fails: bool = Field(False, description="At reset, record a failed torch.compile in this process.")
 
     def __init__(self, config=None):
         super().__init__(config)
@@ -53,6 +56,8 @@ class PushLine(Simulator):
         seen = os.environ.get("COGROBOT_COMPILE")
         if self.config.expect_compile is not None and seen != self.config.expect_compile:
             raise RuntimeError(f"COGROBOT_COMPILE is {seen!r} in this episode, not {self.config.expect_compile!r}")
+        if self.config.compile_fails:
+            runtime.note_compile_failure(f"RuntimeError: no compiler (process {os.getpid()})")
         self.q = np.zeros(14, np.float32)
         self.q[0] = (seed % 7) / 10
         return self._obs()

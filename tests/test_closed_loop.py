@@ -309,16 +309,18 @@ def test_every_episode_runs_under_the_compile_mode_decided_before_the_first(work
         summary, _ = evaluate_trained(registry, "push-line", {"expect_compile": expected}, tmp_path / "policy", None,
                                       cfg, tmp_path / f"eval-{expected}", workers=workers, progress=False)  # fmt: skip
         assert summary["compile"] == expected and summary["successes"] == 4, summary["failures"]
-        serial_on = workers == 1 and expected == "on"  # only this process knows whether its compile failed
-        assert summary.get("compile_failed", "absent") == (None if serial_on else "absent")
-    if workers == 1:  # a compile that failed (the plans then ran eagerly) is recorded, not hidden
-        from cogrobot.models import dit
+        assert summary["compile_failed"] is None
+    # a compile that failed (the plans then ran eagerly) is recorded, not hidden, in this process or a worker
+    from cogrobot import runtime
 
-        monkeypatch.setitem(dit._COMPILED, "failed", "RuntimeError: no compiler")
-        monkeypatch.setenv("COGROBOT_COMPILE", "on")
-        out = tmp_path / "eval-failed"
-        summary, _ = evaluate_trained(registry, "push-line", {}, tmp_path / "policy", None, cfg, out, progress=False)
-        assert summary["compile_failed"] == "RuntimeError: no compiler"
+    monkeypatch.setitem(runtime._COMPILE_FAILURE, "why", None)
+    monkeypatch.setenv("COGROBOT_COMPILE", "on")
+    out = tmp_path / "eval-failed"
+    summary, _ = evaluate_trained(registry, "push-line", {"compile_fails": True}, tmp_path / "policy", None, cfg, out,
+                                  workers=workers, progress=False)  # fmt: skip
+    assert summary["compile_failed"].startswith("RuntimeError: no compiler (process ")
+    assert (runtime.compile_failure() is None) == (workers > 1), "a worker's failure stays in the worker"
+    assert json.loads((out / "eval.json").read_text())["compile_failed"] == summary["compile_failed"]
     # a direct run_episodes caller: its own mode, not the one its fork server may have started with ('on' above)
     from cogrobot.control.parallel import run_episodes
 

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cogrobot import runtime
 from cogrobot.models import dit as dit_module
 from cogrobot.models.dit import VideoDiT, modulate
 from cogrobot.nn import gelu_tanh, patchify, sincos, sincos_3d, unpatchify
@@ -149,7 +150,7 @@ def compile_mode(monkeypatch):
         monkeypatch.setenv("COGROBOT_COMPILE", mode)
 
     monkeypatch.setitem(dit_module._COMPILED, "fn", None)
-    monkeypatch.setitem(dit_module._COMPILED, "failed", None)
+    monkeypatch.setitem(runtime._COMPILE_FAILURE, "why", None)
     return set_mode
 
 
@@ -197,7 +198,7 @@ def test_compiled_path_matches_the_old_module_in_training(compile_mode, monkeypa
     old, new = pair()
     args = inputs(tokens=True)
     out_new = new.train()(*args)
-    assert dit_module._COMPILED["failed"] is None
+    assert runtime.compile_failure() is None
     out_old = old.train()(*args)
     torch.testing.assert_close(out_new, out_old, rtol=1e-5, atol=1e-5)
     out_old.square().mean().backward()
@@ -213,7 +214,7 @@ def test_inductor_compiled_core_matches_eager(compile_mode):
     old, new = pair()
     args = inputs()
     out_new = new.train()(*args)
-    assert dit_module._COMPILED["failed"] is None
+    assert runtime.compile_failure() is None
     out_old = old(*args)
     torch.testing.assert_close(out_new, out_old, rtol=1e-5, atol=1e-5)
     out_old.square().mean().backward()
@@ -233,7 +234,7 @@ def test_a_failing_compile_warns_once_and_runs_eagerly(compile_mode, monkeypatch
     with pytest.warns(UserWarning, match="no C\\+\\+ compiler here"):
         out = new(*args)
     torch.testing.assert_close(out, old(*args), rtol=1e-5, atol=1e-5)
-    assert "RuntimeError" in dit_module._COMPILED["failed"]
+    assert "RuntimeError" in runtime.compile_failure()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         new(*args)  # no second warning, no second try
@@ -364,7 +365,7 @@ def test_compiled_training_resumes_exports_and_reloads_like_eager(compile_mode, 
         return [json.loads(line)["loss"] for line in (out / "log.jsonl").read_text().splitlines()], gen
 
     full, gen = fit(tmp_path / "full", 4)
-    assert dit_module._COMPILED["failed"] is None
+    assert runtime.compile_failure() is None
     fit(tmp_path / "part", 2)
     part, _ = fit(tmp_path / "part", 4, resume=True)
     assert part == full

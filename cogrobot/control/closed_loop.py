@@ -61,6 +61,7 @@ class Rollout:
     frames: list[np.ndarray] = field(default_factory=list)
     plans: list[np.ndarray] = field(default_factory=list)
     actions_sha1: str = ""  # of the bytes of every action sent to the simulator: equal for equal rollouts
+    compile_failed: str | None = None  # why torch.compile had failed in its process by the episode's end (then eager)
 
 
 @dataclass(frozen=True)
@@ -242,11 +243,14 @@ def rollout(
         out.success = False
         out.reason = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
     out.actions_sha1 = digest.hexdigest()
+    out.compile_failed = runtime.compile_failure()
     return out
 
 
 def summarize_rollouts(rollouts: list[Rollout], cfg: ClosedLoopConfig) -> dict:
-    """Success per seed, mean +- std across seeds, Wilson interval, failure reasons, time per step."""
+    """Success per seed, mean +- std across seeds, Wilson interval, failure reasons, time per step, and
+    ``compile_failed``: why torch.compile failed in the process of an episode (the first in protocol order;
+    its plans and the later ones there ran eagerly), None where it never did."""
     per_seed = [float(np.mean([r.success for r in rollouts if r.seed == s])) for s in range(cfg.seeds)]
     wins, n = sum(r.success for r in rollouts), len(rollouts)
     steps = max(1, sum(r.steps for r in rollouts))
@@ -266,6 +270,7 @@ def summarize_rollouts(rollouts: list[Rollout], cfg: ClosedLoopConfig) -> dict:
         "wilson_95": [lo, hi],
         "failures": reasons,
         "seconds_per_step": {k: sum(r.seconds[k] for r in rollouts) / steps for k in STAGES},
+        "compile_failed": next((r.compile_failed for r in rollouts if r.compile_failed), None),
         "episodes_detail": [
             {
                 "seed": r.seed,
@@ -420,6 +425,7 @@ def first_runs(summary: dict, runs: int, source: str = "eval.json") -> dict:
     cfg = ClosedLoopConfig(seeds=len(have), runs=runs, **protocol)
     out = {**summary, **summarize_rollouts(kept, cfg)}
     out["seconds_per_step"] = summary.get("seconds_per_step")  # not kept per episode: the whole evaluation's stay
+    out["compile_failed"] = summary.get("compile_failed")  # likewise
     out["animations"] = [a for a in summary.get("animations", []) if (r := _run_of(a)) is not None and r < runs]
     # the compile mode 'cogrobot eval --runs runs' would choose under auto (its own plan count), beside the one used
     plans = cfg.most_plans() if plans_video(summary.get("planner")) and "max_steps" in protocol else 0

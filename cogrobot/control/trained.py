@@ -37,9 +37,8 @@ def evaluate_trained(
     each with ``threads`` torch threads; the per-episode results are those of ``workers=1``.
     ``temporal_ensemble``: ``"policy"`` (the policy's own setting), ``"off"`` (receding horizon) or ACT's m
     (:func:`cogrobot.policy.control.controller_for`); eval.json records the m used (null: receding horizon), and
-    ``compile``, the DiT's compile mode for all of the plans (:meth:`EvalSpec.planned_compile`), with, in this
-    process under ``on``, ``compile_failed`` (why Inductor failed, the plans then eager; null: it did not); a
-    worker's failure shows only as its warning in the log.
+    ``compile``, the DiT's compile mode for all of the plans (:meth:`EvalSpec.planned_compile`), with
+    ``compile_failed`` (why Inductor failed in this process or a worker, the plans then eager; null: it did not).
     """
     from cogrobot.policy.control import ensemble_setting
     from cogrobot.rundir import RunDir
@@ -66,10 +65,6 @@ def evaluate_trained(
                 summary = evaluate(sim, make_controller, plan, cfg, out, progress, threads=threads)
             finally:
                 sim.close()
-        if spec.compile == "on":  # a failed compile runs eagerly (and warns): the record says so
-            from cogrobot.models.dit import compile_failure
-
-            summary["compile_failed"] = compile_failure()
     summary.update(
         policy=str(policy_path), planner=label, policy_type=kind, simulator=sim_name, task=task, workers=workers
     )

@@ -59,7 +59,7 @@ COMPILE_AFTER_TRAIN_MACS = 1.5e13
 #: ``auto`` compile of sampling: eager denoiser evaluations (per model, in this process) after which its
 #: sampling compiles; about 300 s of dit-small's at 64 px (about 42 ms each at one thread).
 COMPILE_AFTER_EVALUATIONS = 7000
-_COMPILED: dict = {"fn": None, "failed": None}
+_COMPILED: dict = {"fn": None}
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -231,14 +231,14 @@ class VideoDiT(nn.Module):
             raise ValueError(f"latent grid {tuple(x.shape[2:])} differs from the configured {tuple(self.latent_size)}")
         c = self.t_embed(t) + context.c_text  # (B, D)
         with _autocast(x):
-            if context.compiled and _COMPILED["failed"] is None:
+            if context.compiled and runtime.compile_failure() is None:
                 try:
                     return _compiled_core()(self, x, c, context.ctx, context.mask, context.kv)
                 except Exception as exc:  # any compiler failure: warn once, stay eager
                     first = (str(exc).strip().splitlines() or [""])[0][:300]
-                    _COMPILED["failed"] = f"{type(exc).__name__}: {first}"
+                    runtime.note_compile_failure(f"{type(exc).__name__}: {first}")
                     warnings.warn(
-                        f"torch.compile of the DiT failed, running eagerly: {_COMPILED['failed']}", stacklevel=2
+                        f"torch.compile of the DiT failed, running eagerly: {runtime.compile_failure()}", stacklevel=2
                     )
             if self.training and torch.is_grad_enabled():
                 return self._core(x, c, context.ctx, context.mask, context.kv)
@@ -265,7 +265,7 @@ class VideoDiT(nn.Module):
     def _use_compiled(self, batch: int, context: int) -> bool:
         """Whether this call (``batch`` samples, ``context`` tokens) runs the compiled core (see the module
         docstring for the policy)."""
-        if _COMPILED["failed"] is not None:
+        if runtime.compile_failure() is not None:
             return False
         mode = runtime.compile_mode()
         if mode != "auto":
@@ -281,11 +281,6 @@ class VideoDiT(nn.Module):
 def _autocast(x: torch.Tensor):
     """CPU bf16 autocast where the CPU has native bf16 (or COGROBOT_PRECISION=bf16), else a no-op context."""
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=x.device.type == "cpu" and runtime.bf16_autocast())
-
-
-def compile_failure() -> str | None:
-    """Why torch.compile of the DiT failed in this process (it then runs eagerly), or None: no failure so far."""
-    return _COMPILED["failed"]
 
 
 def _compiled_core():
