@@ -1,6 +1,8 @@
 """Run stages: reuse by key, shared cache across runs, redo downstream on change, resume after a crash."""
 
 import json
+import os
+from pathlib import Path
 
 import pytest
 
@@ -135,3 +137,104 @@ def test_records_from_before_outputs_were_listed_are_still_reused(tmp_path):
     calls.clear()
     _run(tmp_path, tmp_path / "a", calls)
     assert calls == []
+
+
+def _training_stages(calls):
+    """A shared stage that trains (checkpoints beside its model, its result names its folder) and a run's own
+    stage that records a path inside its run."""
+
+    def train(ctx, out):
+        calls.append("train")
+        (out / "checkpoints/step-1").mkdir(parents=True, exist_ok=True)
+        (out / "checkpoints/step-1/state.json").write_text("{}")
+        (out / "model").mkdir(exist_ok=True)
+        (out / "model/weights.bin").write_text("weights")
+        return {"dir": os.path.abspath(out), "model": os.path.abspath(out / "model")}  # as `cogrobot ablate --out`
+
+    def video(ctx, out):
+        calls.append("video")
+        assert (Path(ctx.results["train"]["model"]) / "weights.bin").is_file(), "reads the result's path"
+        (ctx.run.root / "samples.txt").write_text("samples")
+        return {"samples": os.path.abspath(ctx.run.root / "samples.txt")}
+
+    return [Stage("train", train, reads=("seed",), shared=True), Stage("video", video, reads=())]
+
+
+def test_deleted_checkpoints_do_not_redo_a_finished_training(tmp_path):
+    """Checkpoints are resume state: deleting them to free disk keeps the stage (its model/ is checked); a record
+    written while checkpoints were still listed is reused too."""
+    import shutil
+
+    calls, logs = [], []
+    ctx = run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
+                       log=logs.append)  # fmt: skip
+    out = ctx.outputs["train"]
+    record = json.loads((out / "done.json").read_text())
+    names = list(record["outputs"])
+    assert [n for n in names if "/checkpoints/" in n] == [] and any("/model/weights.bin" in n for n in names)
+    for done in (out / "done.json", tmp_path / "a/stages/train/done.json"):  # as records were before
+        old = json.loads(done.read_text())
+        old["outputs"][str(out / "checkpoints/step-1/state.json")] = {"size": 2}
+        done.write_text(json.dumps(old))
+    shutil.rmtree(out / "checkpoints")
+    calls.clear()
+    run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
+                 log=logs.append)  # fmt: skip
+    assert calls == [], logs
+    (out / "model/weights.bin").unlink()  # the result itself is still checked
+    calls.clear()
+    run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
+                 log=logs.append)  # fmt: skip
+    assert calls == ["train", "video"]
+
+
+def test_a_project_moved_as_a_whole_reuses_every_stage_where_it_is_now(tmp_path, monkeypatch):
+    """Records name absolute paths (a shared cache lies outside the run): moved with the project (or read through
+    another path to it, as a worktree whose runs/ links here), they are read where they are now, not recomputed."""
+    import shutil
+
+    calls = []
+    first, second = tmp_path / "first", tmp_path / "second"
+    first.mkdir()
+    monkeypatch.chdir(first)  # the project's config names its output folder relative to it, as configs/*.yaml do
+    config = load_config(None, sets=["output_dir=runs"])
+    run_pipeline(config, "runs/a", registry=get_registry(), stages=_training_stages(calls), log=lambda m: None)
+    assert calls == ["train", "video"]
+    shutil.move(first, second)
+    monkeypatch.chdir(second)
+    calls.clear()
+    logs = []
+    ctx = run_pipeline(config, "runs/a", registry=get_registry(), stages=_training_stages(calls), log=logs.append)
+    assert calls == [], logs
+    assert ctx.results["train"]["model"].startswith(str(second)), ctx.results["train"]
+    assert ctx.results["video"]["samples"] == str(second / "runs/a/samples.txt")
+    for done in (second / "runs/a/stages/train/done.json", second / "runs/a/stages/video/done.json"):
+        assert str(first) not in done.read_text(), "the run's records now say where the outputs are"
+
+
+def test_a_run_whose_copy_of_a_shared_record_is_stale_reuses_the_cache_by_its_own_record(tmp_path):
+    """A later run that resumed a shared training rewrites its small files (run.yaml, summary.json) and the cache's
+    record; an earlier run's copy of that record is then stale, and the cache's own record decides."""
+    calls, logs = [], []
+    ctx = run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
+                       log=logs.append)  # fmt: skip
+    summary = ctx.outputs["train"] / "summary.json"
+    summary.write_text('{"steps": 800}')
+    cache_record = ctx.outputs["train"] / "done.json"
+    record = json.loads(cache_record.read_text())
+    record["outputs"][str(summary)] = {"size": summary.stat().st_size}  # as the later run recorded it
+    cache_record.write_text(json.dumps(record))
+    copy = tmp_path / "a/stages/train/done.json"
+    stale = json.loads(copy.read_text())
+    stale["outputs"][str(summary)] = {"size": 3}  # as this run recorded it before
+    copy.write_text(json.dumps(stale))
+    calls.clear()
+    run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
+                 log=logs.append)  # fmt: skip
+    assert calls == [], logs
+    summary.write_text('{"steps": 8000}')  # changed since either record: recomputed, and the log says why
+    calls.clear()
+    logs.clear()
+    run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
+                 log=logs.append)  # fmt: skip
+    assert calls == ["train", "video"] and f"[train] not reused: {summary} changed since it was made" in " ".join(logs)

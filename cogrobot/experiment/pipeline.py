@@ -12,7 +12,14 @@ of an ablation) reuses it; the run's own ``stages/<name>/done.json`` points ther
 A done record also lists the files the stage made (its ``outputs``: each file's size, and the
 XXH3-128 digest of files up to :data:`DIGEST_LIMIT`). A stage is reused only while every one of
 them is still there and unchanged; otherwise the log says which file is missing or changed and the
-stage is recomputed, and so is every stage after it (their inputs were remade).
+stage is recomputed, and so is every stage after it (their inputs were remade). A training's
+checkpoints and cached latents (:data:`UNCHECKED_DIRS`) are neither listed nor checked: they are
+resume state and a cache, not what a later stage reads, and deleting them frees disk without
+costing the stage.
+
+A record names the folder it was made in (``path``). Reused from another place (the project
+moved, or a worktree whose ``runs/`` was a link to this one), its paths under that folder, and
+under the run it belonged to, are read where they are now (:func:`moved_record`).
 """
 
 from __future__ import annotations
@@ -36,6 +43,11 @@ FORMAT_VERSION = 2
 
 #: Outputs up to this size have their digest recorded and checked on reuse; larger ones their size.
 DIGEST_LIMIT = 64 << 20
+
+#: Folders inside a stage's outputs that are not its result, so neither recorded nor checked on reuse: a
+#: training's checkpoints (resume state; ``keep_last`` prunes them, and the result is its exported
+#: ``model/``) and the latents cached beside an autoencoder (encoded again when missing).
+UNCHECKED_DIRS = ("checkpoints", "latents")
 
 
 @dataclass
@@ -97,15 +109,29 @@ def _name(path: Path, root: Path) -> str:
 
 
 def _files(paths: list[Path]) -> list[Path]:
-    """The files of ``paths`` (folders walked, links to folders inside them not followed)."""
+    """The files of ``paths`` (folders walked, links to folders inside them not followed, and the
+    :data:`UNCHECKED_DIRS` inside them left out)."""
     found = []
     for p in paths:
         if p.is_file():
             found.append(p)
         elif p.is_dir():
-            for folder, _, names in os.walk(p):
+            for folder, dirs, names in os.walk(p):
+                dirs[:] = sorted(d for d in dirs if d not in UNCHECKED_DIRS)
                 found += [Path(folder) / n for n in sorted(names) if (Path(folder) / n).is_file()]
     return found
+
+
+def _unchecked(name: str, made_in: str) -> bool:
+    """Whether a recorded output lies in one of the :data:`UNCHECKED_DIRS` (records written before they were
+    left out list them): judged below the run or the stage folder, never by the folders above them."""
+    path = Path(name)
+    if path.is_absolute():
+        try:
+            path = path.relative_to(made_in)
+        except ValueError:
+            return False
+    return not path.is_absolute() and any(part in UNCHECKED_DIRS for part in path.parts)
 
 
 def inventory(paths: list[Path], root: Path, skip: tuple[Path, ...] = ()) -> dict[str, dict]:
@@ -128,7 +154,10 @@ def output_problem(record: dict, root: Path, declared: list[Path]) -> str | None
     if outputs is None:  # a record written before outputs were listed: its folders must still be there
         gone = [p for p in declared if not p.exists()]
         return f"{gone[0]} is missing" if gone else None
+    made_in = made_in_folder(record)
     for name, entry in outputs.items():
+        if _unchecked(name, made_in):
+            continue
         path = root / name if not Path(name).is_absolute() else Path(name)
         if not path.is_file():
             return f"{path} is missing"
@@ -180,17 +209,56 @@ class Progress:
         return text
 
 
+def made_in_folder(record: dict) -> str:
+    """The absolute folder a done record was made in: its ``path``; a relative one (records before session 14,
+    relative to where the run was started) read off its absolute output names (``<there>/<path>/...``), else
+    taken from here."""
+    relative = record.get("path") or "."
+    if os.path.isabs(relative):
+        return relative
+    part = os.sep + relative.strip(os.sep) + os.sep
+    for name in record.get("outputs") or {}:
+        i = name.find(part) if os.path.isabs(name) else -1
+        if i >= 0:
+            return name[: i + len(part) - 1]
+    return os.path.abspath(relative)
+
+
+def moved_record(record: dict, out: Path, run_root: Path | None = None) -> dict:
+    """``record`` with every path under the folder it was made in (its ``path``) moved to ``out``, where that
+    stage's output is now, and, for a run's own stage (``run_root``: its folder was ``<run>/stages/<name>``),
+    every path under the run it was made in moved to ``run_root``. Unchanged when nothing moved."""
+    if not record.get("path"):
+        return record
+    moves = [(made_in_folder(record), os.path.abspath(out))]
+    if run_root is not None:
+        moves.append((os.path.dirname(os.path.dirname(moves[0][0])), os.path.abspath(run_root)))
+    moves = [(old, new) for old, new in moves if old != new]
+    if not moves:
+        return record
+
+    def move(value):
+        if isinstance(value, str):
+            for old, new in moves:
+                if value == old or value.startswith(old + os.sep):
+                    return new + value[len(old) :]
+            return value
+        if isinstance(value, dict):
+            return {move(k): move(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [move(v) for v in value]
+        return value
+
+    return move(record)
+
+
 def _reusable(record_file: Path, key: str) -> dict | None:
-    """The done record in ``record_file`` when it has ``key`` and its output folder still exists."""
+    """The done record in ``record_file`` when it has ``key``."""
     try:
         record = json.loads(record_file.read_text()) if record_file.is_file() else {}
     except (json.JSONDecodeError, UnicodeDecodeError):
         return None  # a damaged record: the stage is recomputed
-    if record.get("key") != key:
-        return None
-    if not Path(record.get("path", record_file.parent)).is_dir():
-        return None
-    return record
+    return record if record.get("key") == key else None
 
 
 def run_pipeline(
@@ -226,21 +294,27 @@ def run_pipeline(
             out = stage_cache(config.output_dir, stage.name, key) if stage.shared else done.parent
             ctx.outputs[stage.name] = out
             upstream_ran = [a for a in after if a in ran]
+            problem = None
+            # the run's own record, then (a shared stage) the cache's: a later run may have remade the cache since
             for record_file in (done, out / "done.json") if not (force or upstream_ran) else ():
-                record = _reusable(record_file, key)
-                if record is None:
+                recorded = _reusable(record_file, key)
+                if recorded is None:
                     continue
+                record = moved_record(recorded, out, None if stage.shared else run.root)
+                if not Path(record.get("path", record_file.parent)).is_dir():
+                    continue  # its output folder is gone
                 problem = output_problem(record, run.root, stage.output_paths(ctx, out))
                 if problem:
-                    log(f"[{stage.name}] not reused: {problem}")
-                    break
+                    continue
                 ctx.results[stage.name] = record["result"]
-                if record_file != done:
-                    write_json(done, {**record, "path": str(out)})
+                if record_file != done or record is not recorded:  # the run's record, where the output is now
+                    write_json(done, {**record, "path": os.path.abspath(out)})
                 log(f"[{stage.name}] reused ({record['seconds']:.1f} s when it ran)")
                 break
             if stage.name in ctx.results:
                 continue
+            if problem:
+                log(f"[{stage.name}] not reused: {problem}")
             ran.add(stage.name)
             log(f"[{stage.name}] running")
             run.event(stage=stage.name, event="start")
@@ -250,7 +324,13 @@ def run_pipeline(
             seconds = time.perf_counter() - t0
             ctx.results[stage.name] = result
             outputs = inventory(stage.output_paths(ctx, out), run.root, skip=(done, out / "done.json"))
-            record = {"key": key, "seconds": seconds, "result": result, "path": str(out), "outputs": outputs}
+            record = {
+                "key": key,
+                "seconds": seconds,
+                "result": result,
+                "path": os.path.abspath(out),
+                "outputs": outputs,
+            }
             if stage.shared:
                 write_json(out / "done.json", record)
             write_json(done, record)
