@@ -176,6 +176,10 @@ def test_eval_table_runs_takes_the_episodes_a_shorter_evaluation_makes(tmp_path)
     for key in (*keys, "episodes_detail"):
         assert cut[key] == small[key], key
     assert cut["first_runs"] == {"runs": 2, "of": 4, "compile_alone": "off"}  # no video planner: no plans
+    failed = {**big, "compile_failed": "RuntimeError: no compiler"}
+    assert first_runs(failed, 2)["compile_failed"] == failed["compile_failed"], "the whole evaluation's, kept"
+    older = {k: v for k, v in big.items() if k != "compile_failed"}  # an eval.json from before it was recorded
+    assert "compile_failed" not in first_runs(older, 2), "claims nothing the file did not"
     shown = ["rollout_seed0_run0.gif", "rollout_seed0_run3.gif"]
     assert first_runs({**big, "animations": shown}, 2)["animations"] == shown[:1], "only the runs kept"
     video = {**big, "planner": "video", "max_steps": 20, "replan_every": 8}  # 3 seeds x 4 runs x 3 plans: 36

@@ -145,11 +145,15 @@ def _training_stages(calls):
 
     def train(ctx, out):
         calls.append("train")
-        (out / "checkpoints/step-1").mkdir(parents=True, exist_ok=True)
-        (out / "checkpoints/step-1/state.json").write_text("{}")
-        (out / "model").mkdir(exist_ok=True)
-        (out / "model/weights.bin").write_text("weights")
-        return {"dir": os.path.abspath(out), "model": os.path.abspath(out / "model")}  # as `cogrobot ablate --out`
+        train_dir = out / "train/text-to-flow"  # as cogrobot.rundir.TrainDir lays a training out
+        (train_dir / "checkpoints/step-1").mkdir(parents=True, exist_ok=True)
+        (train_dir / "checkpoints/step-1/state.json").write_text("{}")
+        (train_dir / "model").mkdir(exist_ok=True)
+        (train_dir / "model/weights.bin").write_text("weights")
+        (out / "latents").mkdir(exist_ok=True)  # a folder of that name outside a training is output like any
+        (out / "latents/table.bin").write_text("table")
+        # absolute, as `cogrobot ablate --out` makes them
+        return {"dir": os.path.abspath(train_dir), "model": os.path.abspath(train_dir / "model")}
 
     def video(ctx, out):
         calls.append("video")
@@ -172,25 +176,33 @@ def test_deleted_checkpoints_do_not_redo_a_finished_training(tmp_path):
     record = json.loads((out / "done.json").read_text())
     names = list(record["outputs"])
     assert [n for n in names if "/checkpoints/" in n] == [] and any("/model/weights.bin" in n for n in names)
+    assert any(n.endswith("/latents/table.bin") for n in names)
     for done in (out / "done.json", tmp_path / "a/stages/train/done.json"):  # as records were before
         old = json.loads(done.read_text())
-        old["outputs"][str(out / "checkpoints/step-1/state.json")] = {"size": 2}
+        old["outputs"][str(out / "train/text-to-flow/checkpoints/step-1/state.json")] = {"size": 2}
         done.write_text(json.dumps(old))
-    shutil.rmtree(out / "checkpoints")
+    shutil.rmtree(out / "train/text-to-flow/checkpoints")
     calls.clear()
     run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
                  log=logs.append)  # fmt: skip
     assert calls == [], logs
-    (out / "model/weights.bin").unlink()  # the result itself is still checked
+    (out / "latents/table.bin").unlink()  # not a training's latents: checked
+    calls.clear()
+    run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
+                 log=logs.append)  # fmt: skip
+    assert calls == ["train", "video"]
+    (out / "train/text-to-flow/model/weights.bin").unlink()  # the result itself is still checked
     calls.clear()
     run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
                  log=logs.append)  # fmt: skip
     assert calls == ["train", "video"]
 
 
-def test_a_project_moved_as_a_whole_reuses_every_stage_where_it_is_now(tmp_path, monkeypatch):
+@pytest.mark.parametrize("legacy", [False, True])
+def test_a_project_moved_as_a_whole_reuses_every_stage_where_it_is_now(tmp_path, monkeypatch, legacy):
     """Records name absolute paths (a shared cache lies outside the run): moved with the project (or read through
-    another path to it, as a worktree whose runs/ links here), they are read where they are now, not recomputed."""
+    another path to it, as a worktree whose runs/ links here), they are read where they are now, not recomputed.
+    ``legacy``: records as written before session 14, whose ``path`` was relative to where the run started."""
     import shutil
 
     calls = []
@@ -200,6 +212,13 @@ def test_a_project_moved_as_a_whole_reuses_every_stage_where_it_is_now(tmp_path,
     config = load_config(None, sets=["output_dir=runs"])
     run_pipeline(config, "runs/a", registry=get_registry(), stages=_training_stages(calls), log=lambda m: None)
     assert calls == ["train", "video"]
+    if legacy:  # the shared stage's records, as the results15 runs' prepare and autoencoder records are: a relative
+        # path, absolute output names (a run's own stages then recorded relative results, which move by themselves)
+        for done in (first / "runs/cache").glob("*/done.json"), [first / "runs/a/stages/train/done.json"]:
+            for d in done:
+                record = json.loads(d.read_text())
+                record["path"] = "./" + os.path.relpath(record["path"], first)
+                d.write_text(json.dumps(record))
     shutil.move(first, second)
     monkeypatch.chdir(second)
     calls.clear()
@@ -214,7 +233,8 @@ def test_a_project_moved_as_a_whole_reuses_every_stage_where_it_is_now(tmp_path,
 
 def test_a_run_whose_copy_of_a_shared_record_is_stale_reuses_the_cache_by_its_own_record(tmp_path):
     """A later run that resumed a shared training rewrites its small files (run.yaml, summary.json) and the cache's
-    record; an earlier run's copy of that record is then stale, and the cache's own record decides."""
+    record; an earlier run's copy of that record is then stale: the cache's own record lets the stage be reused,
+    but this run's later stages read the cache as it was, so they are recomputed."""
     calls, logs = [], []
     ctx = run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
                        log=logs.append)  # fmt: skip
@@ -231,7 +251,12 @@ def test_a_run_whose_copy_of_a_shared_record_is_stale_reuses_the_cache_by_its_ow
     calls.clear()
     run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
                  log=logs.append)  # fmt: skip
-    assert calls == [], logs
+    assert calls == ["video"], logs
+    assert any(m.startswith("[train] reused from the cache's record, changed since this run's") for m in logs)
+    calls.clear()
+    run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
+                 log=logs.append)  # fmt: skip
+    assert calls == [], "the run's records were brought up to date"
     summary.write_text('{"steps": 8000}')  # changed since either record: recomputed, and the log says why
     calls.clear()
     logs.clear()

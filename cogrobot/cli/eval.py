@@ -172,6 +172,7 @@ def eval_cmd(
                     "seconds_per_step",
                     "temporal_ensemble",
                     "compile",
+                    "compile_failed",
                 )
             },
             indent=1,

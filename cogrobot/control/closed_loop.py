@@ -243,7 +243,7 @@ def rollout(
         out.success = False
         out.reason = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
     out.actions_sha1 = digest.hexdigest()
-    out.compile_failed = runtime.compile_failure()
+    out.compile_failed = runtime.compile_failure() if runtime.compile_mode() != "off" else None  # off: nothing tried
     return out
 
 
@@ -425,7 +425,10 @@ def first_runs(summary: dict, runs: int, source: str = "eval.json") -> dict:
     cfg = ClosedLoopConfig(seeds=len(have), runs=runs, **protocol)
     out = {**summary, **summarize_rollouts(kept, cfg)}
     out["seconds_per_step"] = summary.get("seconds_per_step")  # not kept per episode: the whole evaluation's stay
-    out["compile_failed"] = summary.get("compile_failed")  # likewise
+    if "compile_failed" in summary:  # likewise (an eval.json from before it was recorded claims nothing)
+        out["compile_failed"] = summary["compile_failed"]
+    else:
+        out.pop("compile_failed")
     out["animations"] = [a for a in summary.get("animations", []) if (r := _run_of(a)) is not None and r < runs]
     # the compile mode 'cogrobot eval --runs runs' would choose under auto (its own plan count), beside the one used
     plans = cfg.most_plans() if plans_video(summary.get("planner")) and "max_steps" in protocol else 0

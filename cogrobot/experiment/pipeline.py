@@ -44,10 +44,15 @@ FORMAT_VERSION = 2
 #: Outputs up to this size have their digest recorded and checked on reuse; larger ones their size.
 DIGEST_LIMIT = 64 << 20
 
-#: Folders inside a stage's outputs that are not its result, so neither recorded nor checked on reuse: a
-#: training's checkpoints (resume state; ``keep_last`` prunes them, and the result is its exported
-#: ``model/``) and the latents cached beside an autoencoder (encoded again when missing).
+#: Folders of a training (``train/<task>/<folder>``, cogrobot.rundir.TrainDir) that are not its result, so neither
+#: recorded nor checked on reuse: its checkpoints (resume state; ``keep_last`` prunes them, and the result is its
+#: exported ``model/``) and the latents cached beside an autoencoder (encoded again when missing).
 UNCHECKED_DIRS = ("checkpoints", "latents")
+
+
+def _is_unchecked(parts: tuple[str, ...]) -> bool:
+    """Whether a path (its parts, below a run or stage folder) lies in a training's :data:`UNCHECKED_DIRS`."""
+    return any(p in UNCHECKED_DIRS and i >= 2 and parts[i - 2] == "train" for i, p in enumerate(parts))
 
 
 @dataclass
@@ -117,7 +122,8 @@ def _files(paths: list[Path]) -> list[Path]:
             found.append(p)
         elif p.is_dir():
             for folder, dirs, names in os.walk(p):
-                dirs[:] = sorted(d for d in dirs if d not in UNCHECKED_DIRS)
+                below = Path(folder).relative_to(p).parts
+                dirs[:] = sorted(d for d in dirs if not _is_unchecked((p.parent.name, p.name, *below, d)))
                 found += [Path(folder) / n for n in sorted(names) if (Path(folder) / n).is_file()]
     return found
 
@@ -131,7 +137,7 @@ def _unchecked(name: str, made_in: str) -> bool:
             path = path.relative_to(made_in)
         except ValueError:
             return False
-    return not path.is_absolute() and any(part in UNCHECKED_DIRS for part in path.parts)
+    return not path.is_absolute() and _is_unchecked(path.parts)
 
 
 def inventory(paths: list[Path], root: Path, skip: tuple[Path, ...] = ()) -> dict[str, dict]:
@@ -213,7 +219,7 @@ def made_in_folder(record: dict) -> str:
     """The absolute folder a done record was made in: its ``path``; a relative one (records before session 14,
     relative to where the run was started) read off its absolute output names (``<there>/<path>/...``), else
     taken from here."""
-    relative = record.get("path") or "."
+    relative = os.path.normpath(record.get("path") or ".")
     if os.path.isabs(relative):
         return relative
     part = os.sep + relative.strip(os.sep) + os.sep
@@ -294,17 +300,19 @@ def run_pipeline(
             out = stage_cache(config.output_dir, stage.name, key) if stage.shared else done.parent
             ctx.outputs[stage.name] = out
             upstream_ran = [a for a in after if a in ran]
-            problem = None
-            # the run's own record, then (a shared stage) the cache's: a later run may have remade the cache since
-            for record_file in (done, out / "done.json") if not (force or upstream_ran) else ():
+            problems = []  # of the records tried, in order
+            # the run's own record, then (a shared stage) the cache's: another run may have remade the cache since
+            for record_file in (
+                ((done, out / "done.json") if stage.shared else (done,)) if not (force or upstream_ran) else ()
+            ):
                 recorded = _reusable(record_file, key)
                 if recorded is None:
                     continue
                 record = moved_record(recorded, out, None if stage.shared else run.root)
-                if not Path(record.get("path", record_file.parent)).is_dir():
-                    continue  # its output folder is gone
-                problem = output_problem(record, run.root, stage.output_paths(ctx, out))
+                problem = None if out.is_dir() else f"{out} is missing"
+                problem = problem or output_problem(record, run.root, stage.output_paths(ctx, out))
                 if problem:
+                    problems.append(problem)
                     continue
                 ctx.results[stage.name] = record["result"]
                 if record_file != done or record is not recorded:  # the run's record, where the output is now
@@ -312,9 +320,14 @@ def run_pipeline(
                 log(f"[{stage.name}] reused ({record['seconds']:.1f} s when it ran)")
                 break
             if stage.name in ctx.results:
+                if problems:  # this run's own record failed and the cache's passed: the cache changed after this
+                    # run's later stages read it, so they are recomputed (the stage itself is not)
+                    log(f"[{stage.name}] reused from the cache's record, changed since this run's ({problems[0]}): "
+                        "the stages after it are recomputed")  # fmt: skip
+                    ran.add(stage.name)
                 continue
-            if problem:
-                log(f"[{stage.name}] not reused: {problem}")
+            if problems:
+                log(f"[{stage.name}] not reused: {problems[-1]}")
             ran.add(stage.name)
             log(f"[{stage.name}] running")
             run.event(stage=stage.name, event="start")
