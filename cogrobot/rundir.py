@@ -60,6 +60,7 @@ class TrainDir:
 
     model = property(lambda self: self.root / "model", doc="The exported model: config.json + model.safetensors.")
     checkpoints = property(lambda self: self.root / "checkpoints", doc="Resumable training states.")
+    latents = property(lambda self: self.root / "latents", doc="(autoencoder) Latents it encoded: a cache.")
     log_file = property(lambda self: self.root / "log.jsonl", doc="One JSON record per logged step.")
     val_file = property(lambda self: self.root / "val.jsonl", doc="Held-out scores, one record per evaluation.")
     summary_file = property(lambda self: self.root / "summary.json", doc="The final training summary.")
@@ -179,8 +180,8 @@ class RunDir:
     @property
     def latent_cache(self) -> Path:
         """A run's latent caches: beside its autoencoder (shared with it when that is linked), else train/latents."""
-        ae = self.training("autoencoder").root
-        return (ae.resolve() / "latents") if ae.is_dir() else self.root / "train" / "latents"
+        ae = self.training("autoencoder")
+        return TrainDir(ae.root.resolve()).latents if ae.root.is_dir() else self.root / "train" / "latents"
 
     def eval_dir(self, label: str) -> Path:
         return self.root / "eval" / label

@@ -1,4 +1,4 @@
-"""``cogrobot train autoencoder | text-to-flow | flow-to-video | sft | policy | export``.
+"""``cogrobot train autoencoder | text-to-flow | flow-to-video | sft | policy | export | prune``.
 
 Every subcommand takes the run config options (``--config``, ``--generator``, ``--set train.lr=...``),
 its data (``--data`` prepared clips, or ``--episodes`` for the policy) and the run directory; it trains
@@ -181,3 +181,25 @@ def export(source, out, weights):
     from cogrobot.train.state import export_checkpoint
 
     click.echo(f"wrote {export_checkpoint(source, out, get_registry(), ema=weights == 'ema')}")
+
+
+@train.command("prune")
+@click.argument("paths", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--keep", type=click.IntRange(min=1), default=1, show_default=True, help="Newest checkpoints to keep.")
+@click.option("--latents", is_flag=True, help="Also delete autoencoders' cached latents (encoded again on demand).")
+@click.option("--dry-run", is_flag=True, help="Say what would be deleted; delete nothing.")
+def prune(paths, keep, latents, dry_run):
+    """Free disk: in every finished training under PATHS (run folders, an ablation's output, runs/), delete all
+    but the newest --keep checkpoints; trainings not finished (no exported model and summary yet) are left
+    whole. Resuming still works from the newest checkpoint, and finished `cogrobot run` stages stay reused."""
+    from cogrobot.train.state import prune_trainings
+
+    records = prune_trainings(list(paths), keep, latents=latents, dry_run=dry_run)
+    verb = "would delete" if dry_run else "deleted"
+    for r in records:
+        if not r["finished"]:
+            click.echo(f"{r['train_dir']}: not finished, left whole")
+        elif r["removed"]:
+            click.echo(f"{r['train_dir']}: {verb} {len(r['removed'])} folders ({r['bytes'] / 1e6:.1f} MB)")
+    total = sum(r["bytes"] for r in records)
+    click.echo(f"{len(records)} trainings; {verb} {total / 1e9:.2f} GB")

@@ -52,7 +52,11 @@ UNCHECKED_DIRS = ("checkpoints", "latents")
 
 def _is_unchecked(parts: tuple[str, ...]) -> bool:
     """Whether a path (its parts, below a run or stage folder) lies in a training's :data:`UNCHECKED_DIRS`."""
-    return any(p in UNCHECKED_DIRS and i >= 2 and parts[i - 2] == "train" for i, p in enumerate(parts))
+    return any(
+        (p in UNCHECKED_DIRS and i >= 2 and parts[i - 2] == "train")
+        or (p == "latents" and i >= 1 and parts[i - 1] == "train")
+        for i, p in enumerate(parts)
+    )  # train/<task>/checkpoints, train/<task>/latents, and a run's own train/latents (RunDir.latent_cache)
 
 
 @dataclass

@@ -229,6 +229,52 @@ def load_weights_for_init(path: str | Path, prefer_ema: bool = True) -> dict[str
     raise DataError(f"--init-from {path}: no model.safetensors or ema.safetensors there")
 
 
+def _size(path: Path) -> int:
+    """Bytes of the files under ``path`` (links not followed)."""
+    return sum(os.lstat(os.path.join(d, n)).st_size for d, _, names in os.walk(path) for n in names)
+
+
+def prune_trainings(
+    roots: list[str | Path], keep: int = 1, *, latents: bool = False, dry_run: bool = False
+) -> list[dict[str, Any]]:
+    """Free the disk that finished trainings under ``roots`` hold beside their result: every checkpoint but the
+    newest ``keep`` (a resumed or extended training continues from the newest) and, with ``latents``, the
+    latents cached beside an autoencoder (encoded again when a training next asks for them). A training
+    (``<run>/train/<task>``) is finished once it has exported its weights and written its summary; any other
+    (running, killed) keeps everything. Linked folders are not followed: a run's link to a shared training is
+    pruned where that training lies. ``dry_run``: remove nothing. A finished stage of ``cogrobot run`` stays
+    reusable (its record leaves these folders out, cogrobot.experiment.pipeline).
+
+    Returns one record per training found, in path order: ``train_dir``, ``finished``, ``removed`` (the
+    folders removed, or that would be) and ``bytes`` (theirs)."""
+    from cogrobot.rundir import TrainDir
+
+    if keep < 1:
+        raise ValueError(f"keep {keep}: a training keeps at least its newest checkpoint (1 or more)")
+    found: set[Path] = set()
+    for root in map(Path, roots):
+        for folder, dirs, _ in os.walk(root):
+            dirs[:] = sorted(d for d in dirs if not os.path.islink(os.path.join(folder, d)))
+            here = Path(folder)
+            if here.parent.name == "train" and ((here / "checkpoints").is_dir() or (here / "latents").is_dir()):
+                found.add(here)
+    records = []
+    for root in sorted(found):
+        train_dir = TrainDir(root)
+        finished = train_dir.summary_file.is_file() and any(train_dir.model.glob("*.safetensors"))
+        removed = list_checkpoints(train_dir.checkpoints)[:-keep] if finished else []
+        if finished and latents and train_dir.latents.is_dir():
+            removed.append(train_dir.latents)
+        size = sum(_size(p) for p in removed)
+        if not dry_run:
+            for p in removed:
+                shutil.rmtree(p)
+        records.append(
+            {"train_dir": str(root), "finished": finished, "removed": [str(p) for p in removed], "bytes": size}
+        )
+    return records
+
+
 def export_checkpoint(source: str | Path, out: str | Path, registry, ema: bool = True) -> Path:
     """A checkpoint's weights as the model of a new run folder ``out``: ``out/train/<task>/model`` (config.json
     and model.safetensors) with the training folder's data.json and run.yaml beside it, so whatever loads a
