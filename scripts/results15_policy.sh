@@ -40,6 +40,11 @@ case $p in
   *) head=(--set policy.prediction_type=sample) ;;
 esac
 [ -d $eps ] || { echo "$0: no demos in $eps"; exit 2; }
+# a finished training (its summary at STEPS, or stopped early by patience) is not resumed again: a resume at its
+# last step would only rewrite its summary (and the cost it records)
+sum=$dir/train/policy/summary.json
+[ -f $sum ] && .venv/bin/python -c "import json,sys; s=json.load(open('$sum')); sys.exit(0 if s['steps'] >= ${STEPS:-30000} or (s.get('validation') or {}).get('stopped') else 1)" \
+  && { echo "$dir: trained (summary.json)"; exit 0; }
 resume=""; ls $dir/train/policy/checkpoints/*/ >/dev/null 2>&1 && resume=--resume
 [ -n "$INIT" ] && [ -z "$resume" ] && extra+=(--init-from $INIT)
 mkdir -p runs/logs

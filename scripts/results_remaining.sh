@@ -37,8 +37,10 @@ case $1 in
       scripts/results15_closed_loop.sh $t 10 10 rdt
     done
     scripts/results17_table.sh ;;
-  video)
-    scripts/results15_video.sh two-arm-lift 3
-    scripts/results15_video.sh transfer-cube 3 ;;
+  video)  # each ablation writes runs/results15/video/ablation.{md,json}: kept per task
+    for t in two-arm-lift transfer-cube; do
+      scripts/results15_video.sh $t 3
+      for f in md json; do cp runs/results15/video/ablation.$f runs/results15/video/ablation-$t-3seeds.$f; done
+    done ;;
   *) echo "usage: $0 issue15 | issue17 | video"; exit 2 ;;
 esac

@@ -325,6 +325,10 @@ def test_every_episode_runs_under_the_compile_mode_decided_before_the_first(work
     assert summary["compile_failed"].startswith("RuntimeError: no compiler (process ")
     assert (runtime.compile_failure() is None) == (workers > 1), "a worker's failure stays in the worker"
     assert json.loads((out / "eval.json").read_text())["compile_failed"] == summary["compile_failed"]
+    monkeypatch.setenv("COGROBOT_COMPILE", "off")  # nothing was compiled: no failure to report, whatever came before
+    summary, _ = evaluate_trained(registry, "push-line", {"compile_fails": True}, tmp_path / "policy", None, cfg,
+                                  tmp_path / "eval-off", workers=workers, progress=False)  # fmt: skip
+    assert summary["compile"] == "off" and summary["compile_failed"] is None
     # a direct run_episodes caller: its own mode, not the one its fork server may have started with ('on' above)
     from cogrobot.control.parallel import run_episodes
 

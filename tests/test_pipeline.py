@@ -263,3 +263,48 @@ def test_a_run_whose_copy_of_a_shared_record_is_stale_reuses_the_cache_by_its_ow
     run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=_training_stages(calls),
                  log=logs.append)  # fmt: skip
     assert calls == ["train", "video"] and f"[train] not reused: {summary} changed since it was made" in " ".join(logs)
+
+
+def test_a_training_restarts_when_a_stage_before_it_ran_again_and_resumes_when_killed(tmp_path, monkeypatch):
+    """A training stage run again because its inputs were remade starts over: resuming would find its old
+    checkpoints at the last step and approve weights made from the old inputs. A killed one resumes."""
+    import shutil
+
+    from cogrobot.experiment import stages as stages_module
+    from cogrobot.rundir import RunDir
+    from cogrobot.train import tasks as tasks_module
+
+    seen = []
+
+    def fake_train(task, assembler, run, data_dir, resume=False, log=print):  # the Trainer, as far as stages see it
+        seen.append(resume)
+        ck = run.training(task).checkpoints / "step-00000010"
+        ck.mkdir(parents=True, exist_ok=True)
+        (ck / "state.json").write_text("{}")
+        if fail[0]:
+            fail[0] = False
+            raise RuntimeError("killed")
+        return {"steps": 10}
+
+    fail = [False]
+    monkeypatch.setattr(tasks_module, "train", fake_train)
+    stages = [
+        Stage("prepare", lambda ctx, out: {"out": str(out)}, reads=("seed",), shared=True),
+        Stage("flow", lambda ctx, out: stages_module._train("text-to-flow", ctx, RunDir(out)), reads=(), shared=True),
+    ]
+    logs = []
+
+    def run():
+        return run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=stages, log=logs.append)
+
+    ctx = run()
+    assert seen == [False]
+    shutil.rmtree(ctx.outputs["prepare"])  # its output gone: remade, so the training after it starts over
+    run()
+    assert seen == [False, False] and any("an earlier stage ran again: starting over" in m for m in logs), logs
+    shutil.rmtree(ctx.outputs["prepare"])
+    fail[0] = True
+    with pytest.raises(RuntimeError, match="killed"):
+        run()
+    run()  # the killed training resumes: its checkpoints were made from today's inputs
+    assert seen == [False, False, False, True]

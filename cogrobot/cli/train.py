@@ -190,11 +190,16 @@ def export(source, out, weights):
 @click.option("--dry-run", is_flag=True, help="Say what would be deleted; delete nothing.")
 def prune(paths, keep, latents, dry_run):
     """Free disk: in every finished training under PATHS (run folders, an ablation's output, runs/), delete all
-    but the newest --keep checkpoints; trainings not finished (no exported model and summary yet) are left
-    whole. Resuming still works from the newest checkpoint, and finished `cogrobot run` stages stay reused."""
+    but the newest --keep checkpoints; trainings not finished (no exported weights and summary yet, or being
+    extended past their summary) are left whole. Resuming still works from the newest checkpoint, and finished
+    `cogrobot run` stages stay reused."""
     from cogrobot.train.state import prune_trainings
 
     records = prune_trainings(list(paths), keep, latents=latents, dry_run=dry_run)
+    if not records:
+        raise click.ClickException(
+            f"no training folder (<run>/train/<task>/ with checkpoints/) under {', '.join(paths)}"
+        )
     verb = "would delete" if dry_run else "deleted"
     for r in records:
         if not r["finished"]:

@@ -68,6 +68,9 @@ class RunContext:
     log: Callable[[str], None] = print
     results: dict[str, dict] = field(default_factory=dict)
     outputs: dict[str, Path] = field(default_factory=dict)
+    #: Whether the stage now running runs because a stage before it ran (or ``--force``): a training then starts
+    #: over instead of resuming the checkpoints it made from the old inputs (a killed run resumes).
+    restart: bool = False
 
     @property
     def config(self) -> RunConfig:
@@ -336,6 +339,9 @@ def run_pipeline(
             log(f"[{stage.name}] running")
             run.event(stage=stage.name, event="start")
             out.mkdir(parents=True, exist_ok=True)
+            for stale in (done, out / "done.json"):  # until it finishes again (a kill must not leave the old one)
+                stale.unlink(missing_ok=True)
+            ctx.restart = force or bool(upstream_ran)
             t0 = time.perf_counter()
             result = stage.run(ctx, out)
             seconds = time.perf_counter() - t0

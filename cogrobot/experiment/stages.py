@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -93,7 +94,11 @@ def _train(task: str, ctx: RunContext, run: RunDir) -> dict:
     from cogrobot.train.state import latest
     from cogrobot.train.tasks import train
 
-    resume = latest(run.training(task).checkpoints) is not None  # a killed run continues
+    checkpoints = run.training(task).checkpoints
+    if ctx.restart and latest(checkpoints) is not None:  # made from the inputs that have changed since
+        ctx.log(f"[{task}] an earlier stage ran again: starting over, not resuming {checkpoints}")
+        shutil.rmtree(checkpoints)
+    resume = latest(checkpoints) is not None  # a killed run continues
     data_dir = ctx.results["prepare"]["out"]
     summary = train(task, ctx.assembler, run, data_dir, resume=resume, log=ctx.log)
     return {"task": task, "dir": str(run.training(task).root), **summary}

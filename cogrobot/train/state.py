@@ -230,8 +230,31 @@ def load_weights_for_init(path: str | Path, prefer_ema: bool = True) -> dict[str
 
 
 def _size(path: Path) -> int:
-    """Bytes of the files under ``path`` (links not followed)."""
-    return sum(os.lstat(os.path.join(d, n)).st_size for d, _, names in os.walk(path) for n in names)
+    """Bytes of the files under ``path`` (links not followed; a file removed meanwhile counts 0)."""
+    total = 0
+    for folder, _, names in os.walk(path):
+        for n in names:
+            try:
+                total += os.lstat(os.path.join(folder, n)).st_size
+            except FileNotFoundError:
+                pass
+    return total
+
+
+def training_finished(train_dir) -> bool:
+    """Whether the training in ``train_dir`` (a cogrobot.rundir.TrainDir) has finished and is not being extended:
+    its weights exported and its summary written at (or past) its newest checkpoint's step, and no checkpoint
+    being written. A resumed extension (``--resume --steps N``) is unfinished once it writes a new checkpoint."""
+    if not train_dir.summary_file.is_file() or not any(train_dir.model.glob("*.safetensors")):
+        return False
+    if any(train_dir.checkpoints.glob(".step-*.tmp-*")):
+        return False
+    newest = latest(train_dir.checkpoints)
+    try:
+        steps = int(read_json(train_dir.summary_file).get("steps", -1))
+    except (ValueError, TypeError, DataError):
+        return False
+    return newest is None or int(STEP_RE.match(newest.name).group(1)) <= steps
 
 
 def prune_trainings(
@@ -251,24 +274,24 @@ def prune_trainings(
 
     if keep < 1:
         raise ValueError(f"keep {keep}: a training keeps at least its newest checkpoint (1 or more)")
-    found: set[Path] = set()
-    for root in map(Path, roots):
-        for folder, dirs, _ in os.walk(root):
+    found: dict[Path, Path] = {}  # resolved -> as found (a root given twice, or through a link, counts once)
+    for root in roots:
+        for folder, dirs, _ in os.walk(os.path.abspath(root)):
             dirs[:] = sorted(d for d in dirs if not os.path.islink(os.path.join(folder, d)))
             here = Path(folder)
             if here.parent.name == "train" and ((here / "checkpoints").is_dir() or (here / "latents").is_dir()):
-                found.add(here)
+                found.setdefault(here.resolve(), here)
     records = []
-    for root in sorted(found):
+    for root in sorted(found.values()):
         train_dir = TrainDir(root)
-        finished = train_dir.summary_file.is_file() and any(train_dir.model.glob("*.safetensors"))
+        finished = training_finished(train_dir)
         removed = list_checkpoints(train_dir.checkpoints)[:-keep] if finished else []
         if finished and latents and train_dir.latents.is_dir():
             removed.append(train_dir.latents)
         size = sum(_size(p) for p in removed)
         if not dry_run:
             for p in removed:
-                shutil.rmtree(p)
+                shutil.rmtree(p, ignore_errors=True)  # a trainer may be deleting its own old ones too
         records.append(
             {"train_dir": str(root), "finished": finished, "removed": [str(p) for p in removed], "bytes": size}
         )
