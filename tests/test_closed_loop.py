@@ -225,6 +225,17 @@ def test_eval_table_paired_difference_to_a_baseline(tmp_path):
     assert res.exit_code == 2 and "matched initial states" in res.output
     res = run(main, ["eval-table", str(tmp_path / "dp.json"), "--label", "DP", "--baseline", "dp"])
     assert res.exit_code == 2 and "--baseline 'dp' is not a row; rows: DP" in res.output
+    # two training seeds of each row: pooled (they used to overwrite each other), paired evaluation by evaluation
+    write_json(tmp_path / "dp1.json", summary([0.5, 0.5, 1.0]))
+    write_json(tmp_path / "ours1.json", summary([0.5, 0.5, 1.0]))
+    both = [str(tmp_path / f) for f in ("dp.json", "dp1.json", "ours.json", "ours1.json")]
+    res = run(main, ["eval-table", *both, "--label", "DP", "--label", "DP", "--label", "ours", "--label", "ours",
+                     "--baseline", "DP"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "| ours | 75.0 ± 27.4 (9/12; " in res.output and "2 evaluations pooled)" in res.output  # 5 + 4 of 6 + 6
+    assert "| ours | +25.0 [-3.7, +53.7] |" in res.output  # blocks +50, +50, +50, 0, 0, 0: t over 6 blocks
+    res = run(main, ["eval-table", *both[:3], "--label", "DP", "--label", "DP", "--label", "ours", "--baseline", "DP"])
+    assert res.exit_code == 2 and "pairs pooled evaluations one by one: 1 evaluations against 2" in res.output
 
 
 # -- cogrobot eval --workers: episodes in worker processes -----------------------------------------

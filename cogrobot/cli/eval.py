@@ -190,7 +190,8 @@ def eval_cmd(
     "--label",
     "labels",
     multiple=True,
-    help="Row name for each EVAL in order (default: policy type / planner); equal labels share a row.",
+    help="Row name for each EVAL in order (default: policy type / planner); equal labels share a row, and "
+    "evaluations of one row on one task (e.g. two training seeds) are pooled, paired with the baseline's in order.",
 )
 @click.option(
     "--baseline",

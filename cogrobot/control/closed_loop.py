@@ -452,6 +452,7 @@ __all__ = [
     "evaluate",
     "first_runs",
     "paired_by_seed",
+    "pooled_summary",
     "read_eval_summary",
     "rollout",
     "success_table",
@@ -469,14 +470,19 @@ def success_table(summaries: list[dict], labels: list[str] | None = None, baseli
     With ``baseline`` (a row's label), a second table gives each other row's difference to it,
     paired by seed: the mean over seeds of (rate - baseline rate) with a 95% t-interval over seeds.
     Pairing needs matched initial states: both evaluations must have run the same simulator seeds.
+
+    Several evaluations of one row on one task (the same label twice, e.g. two training seeds) are pooled
+    (:func:`pooled_summary`): their seeds become blocks, and a paired difference pairs the i-th evaluation
+    with the baseline's i-th on that task, so both need the same number of evaluations there.
     """
     from cogrobot.core.errors import ConfigError
 
     labels = labels or [f"{s.get('policy_type', s.get('policy', '?'))} / {s.get('planner', '?')}" for s in summaries]
     tasks = list(dict.fromkeys(s.get("task", "?") for s in summaries))
-    rows: dict[str, dict[str, dict]] = {}
+    grouped: dict[str, dict[str, list[dict]]] = {}
     for label, s in zip(labels, summaries):
-        rows.setdefault(label, {})[s.get("task", "?")] = s
+        grouped.setdefault(label, {}).setdefault(s.get("task", "?"), []).append(s)
+    rows = {label: {t: pooled_summary(ss) for t, ss in cells.items()} for label, cells in grouped.items()}
     lines = ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
     for label, cells in rows.items():
         lines.append(f"| {label} | " + " | ".join(_success_cell(cells[t]) if t in cells else "-" for t in tasks) + " |")
@@ -502,10 +508,37 @@ def success_table(summaries: list[dict], labels: list[str] | None = None, baseli
     return "\n".join(lines) + "\n"
 
 
+def pooled_summary(summaries: list[dict]) -> dict:
+    """One evaluation (returned as it is), or several of one method on one task pooled into one: every seed of
+    each becomes a block (``per_seed`` concatenated in order; the k-th evaluation's seeds renumbered after the
+    earlier ones'), successes and episodes summed, mean and std over the blocks, the Wilson interval of the
+    pooled rate; ``pooled``: how many. A paired difference then pairs block by block (:func:`paired_by_seed`)."""
+    if len(summaries) == 1:
+        return summaries[0]
+    per_seed, detail, offset = [], [], 0
+    for s in summaries:
+        per_seed += list(s.get("per_seed") or [])
+        detail += [{**e, "seed": int(e["seed"]) + offset} for e in s.get("episodes_detail") or []]
+        offset += len(s.get("per_seed") or [])
+    wins, n = sum(int(s["successes"]) for s in summaries), sum(int(s["episodes"]) for s in summaries)
+    return {
+        "task": summaries[0].get("task", "?"),
+        "successes": wins,
+        "episodes": n,
+        "per_seed": per_seed,
+        "mean": float(np.mean(per_seed)) if per_seed else 0.0,
+        "std": float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else 0.0,
+        "wilson_95": list(wilson_interval(wins, n)),
+        "episodes_detail": detail if all(s.get("episodes_detail") for s in summaries) else [],
+        "pooled": len(summaries),
+    }
+
+
 def _success_cell(s: dict) -> str:
     lo, hi = s.get("wilson_95") or wilson_interval(s["successes"], s["episodes"])
     counts = f"{s['successes']}/{s['episodes']}; {100 * lo:.0f}-{100 * hi:.0f}"
-    return f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f} ({counts})"
+    pooled = f"; {s['pooled']} evaluations pooled" if s.get("pooled", 1) > 1 else ""
+    return f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f} ({counts}{pooled})"
 
 
 def paired_by_seed(method: dict, base: dict) -> dict:
@@ -517,6 +550,11 @@ def paired_by_seed(method: dict, base: dict) -> dict:
     from cogrobot.eval.stats import summarize
 
     a, b = method.get("per_seed"), base.get("per_seed")
+    if method.get("pooled", 1) != base.get("pooled", 1):
+        raise ConfigError(
+            f"paired difference pairs pooled evaluations one by one: {method.get('pooled', 1)} evaluations against "
+            f"{base.get('pooled', 1)} of the baseline (task {method.get('task')}); give the baseline as many"
+        )
     if not a or not b or len(a) != len(b):
         raise ConfigError(
             f"paired difference needs the same number of seeds: {len(a or [])} against {len(b or [])} "
