@@ -189,6 +189,15 @@ class RunDir:
     # ------------------------------------------------------------------ a run being made
     def open(self, config: RunConfig, force: bool = False) -> None:
         """Create the directory or check that it holds this config; record config, version and environment."""
+        self.check(config, force)
+        self.root.mkdir(parents=True, exist_ok=True)
+        write_text(self.config_file, config.to_yaml())
+        write_json(self.meta_file, {"cogrobot": __version__, "config_digest": config.digest()})
+        write_json(self.environment_file, environment())
+
+    def check(self, config: RunConfig, force: bool = False) -> None:
+        """Raise a one-line ConfigError when this directory holds a run of another config or version (unless
+        ``force``); write nothing."""
         if self.meta_file.is_file() and not force:
             meta = json.loads(self.meta_file.read_text())
             if meta.get("cogrobot") != __version__:
@@ -201,10 +210,6 @@ class RunDir:
                     f"{self.root}: holds a run of a different config ({meta.get('config_digest')} vs "
                     f"{config.digest()}); use another --run-dir or --force to start it over"
                 )
-        self.root.mkdir(parents=True, exist_ok=True)
-        write_text(self.config_file, config.to_yaml())
-        write_json(self.meta_file, {"cogrobot": __version__, "config_digest": config.digest()})
-        write_json(self.environment_file, environment())
 
     def event(self, **record: Any) -> None:
         """Append one JSON line to the run's log.jsonl."""

@@ -308,3 +308,42 @@ def test_a_training_restarts_when_a_stage_before_it_ran_again_and_resumes_when_k
         run()
     run()  # the killed training resumes: its checkpoints were made from today's inputs
     assert seen == [False, False, False, True]
+
+
+def test_plan_says_what_a_run_would_do_and_writes_nothing(tmp_path):
+    calls, logs = [], []
+    fresh = tmp_path / "fresh"
+    ctx = run_pipeline(cfg(tmp_path), fresh, registry=get_registry(), stages=make_stages(calls), plan=True,
+                       log=logs.append)  # fmt: skip
+    assert calls == [] and not fresh.exists() and not (tmp_path / "cache").exists(), "nothing run, nothing written"
+    assert ctx.plan == {"data": "run", "train": "run", "score": "run"}
+    assert "[train] would run (after data)" in logs and "[data] would run (no record of its key)" in logs
+    _run(tmp_path, tmp_path / "a", calls)
+    records = {p: p.read_bytes() for p in (tmp_path / "a").rglob("done.json")}
+    calls.clear()
+    ctx = run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=make_stages(calls), plan=True,
+                       log=lambda m: None)  # fmt: skip
+    assert calls == [] and set(ctx.plan.values()) == {"reused"}
+    assert {p: p.read_bytes() for p in (tmp_path / "a").rglob("done.json")} == records
+    other = cfg(tmp_path, "seed=3")  # another config in that folder: refused as a run would be
+    with pytest.raises(Exception, match="holds a run of a different config"):
+        run_pipeline(other, tmp_path / "a", registry=get_registry(), stages=make_stages(calls), plan=True)
+
+
+def test_a_field_added_later_keeps_old_runs_their_digest_at_its_old_behaviour():
+    """train.export came after runs were made: at 'best' (what those runs did) a config digests as one without the
+    field, so finished runs and caches stay reused; at 'last' it is another config."""
+    import hashlib
+
+    from cogrobot.config.run import without_added
+    from cogrobot.experiment.stages import _train_fingerprint
+
+    new = load_config(None)
+    assert new.train.export == "best"
+    data = new.model_dump(mode="json")
+    del data["train"]["export"]  # the config as it was dumped before the field existed
+    old = hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+    assert new.digest() == old and without_added(new.model_dump(mode="json")) == data
+    last = load_config(None, sets=["train.export=last"])
+    assert last.digest() != new.digest() and last.digest("train") != new.digest("train")
+    assert _train_fingerprint("text-to-flow", last) != _train_fingerprint("text-to-flow", new)

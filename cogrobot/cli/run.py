@@ -31,12 +31,19 @@ def show(config):
     "--run-dir", type=click.Path(file_okay=False), default=None, help="Run directory (default: <output_dir>/<name>)."
 )
 @click.option("--force", is_flag=True, help="Redo every stage, even in a directory of another config.")
-def run(config, run_dir, force):
+@click.option("--plan", is_flag=True, help="Only say which stages would be reused and which would run (and why).")
+def run(config, run_dir, force, plan):
     """Resolve the config, build every component and run the experiment's stages."""
     from cogrobot.experiment.stages import run_experiment
     from cogrobot.registry import get_registry
 
-    ctx = run_experiment(config, run_dir, registry=get_registry(), force=force, log=click.echo)
+    ctx = run_experiment(config, run_dir, registry=get_registry(), force=force, plan=plan, log=click.echo)
+    if plan:
+        would = [name for name, what in ctx.plan.items() if what == "run"]
+        click.echo(
+            f"{ctx.run.root}: {len(ctx.plan) - len(would)} stages reused, would run: {', '.join(would) or 'none'}"
+        )
+        return
     click.echo(f"run directory: {ctx.run.root}")
     if "evaluate" in ctx.results:
         click.echo(ctx.run.metrics_table.read_text(), nl=False)
@@ -62,11 +69,19 @@ def run(config, run_dir, force):
     type=click.Path(file_okay=False),
     help="Folder for the runs, their shared cache and the table.",
 )
-def ablate(configs, over, seeds, sets, out):
+@click.option("--plan", is_flag=True, help="Only say, run by run, which stages would be reused and which would run.")
+def ablate(configs, over, seeds, sets, out, plan):
     """Run CONFIGS (one per dataset; default: the embedded config) over variants and seeds; write a table."""
     from cogrobot.experiment.ablate import run_ablation
     from cogrobot.registry import get_registry
 
-    result = run_ablation(list(configs) or [None], list(over), seeds, out, get_registry(), list(sets), log=click.echo)
+    result = run_ablation(
+        list(configs) or [None], list(over), seeds, out, get_registry(), list(sets), log=click.echo, plan=plan
+    )
+    if plan:
+        for p in result["plan"]:
+            would = [name for name, what in p["stages"].items() if what == "run"]
+            click.echo(f"{p['run_dir']}: would run {', '.join(would) or 'nothing (all reused)'}")
+        return
     click.echo((Path(out) / "ablation.md").read_text(), nl=False)
     click.echo(f"{len(result['runs'])} runs; table in {Path(out) / 'ablation.md'}")

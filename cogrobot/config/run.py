@@ -25,6 +25,33 @@ from cogrobot.core.errors import ConfigError, choices
 
 #: Component slots of a run, each holding a plugin of the kind with the same name.
 SLOTS = tuple(INTERFACES)
+
+#: Fields added to the config after runs were made with it, each with the value that behaves as before the field
+#: existed. Holding that value, a field is left out of every digest (the run directory's config digest, the
+#: stages' keys, the trainings' fingerprints), so a run or cache made before the field stays itself and is reused
+#: rather than recomputed; any other value is a new config. Add an entry with every such field (a field whose
+#: old behaviour no value reproduces needs none: its runs are then redone, as they must be).
+ADDED_FIELDS: dict[str, Any] = {
+    "train.export": "best",  # 4747def: before it, a training that scored held-out data exported its best weights
+}
+
+
+def without_added(data: dict, section: str = "") -> dict:
+    """``data`` (a config dump, or the ``section`` of one, e.g. ``train``) without the :data:`ADDED_FIELDS` that
+    hold their old behaviour's value: what a digest hashes."""
+    out = dict(data)
+    for path, old in ADDED_FIELDS.items():
+        head, _, key = path.rpartition(".")
+        if section:
+            if head != section:
+                continue
+            if out.get(key) == old:
+                del out[key]
+        elif isinstance(out.get(head), dict) and out[head].get(key) == old:
+            out[head] = {k: v for k, v in out[head].items() if k != key}
+    return out
+
+
 DEFAULT_CONFIG = Path(__file__).parent / "default.yaml"  # the demo run
 BARE_CONFIG = Path(__file__).parent / "bare.yaml"  # nothing set: every field at its code default
 
@@ -78,7 +105,7 @@ class RunConfig(BaseModel):
 
     def digest(self, *fields: str) -> str:
         """Short content hash of the whole config, or of the named top-level fields."""
-        data = self.model_dump(mode="json")
+        data = without_added(self.model_dump(mode="json"))
         if fields:
             data = {f: data[f] for f in fields}
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]

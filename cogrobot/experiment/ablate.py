@@ -94,9 +94,17 @@ def _metric(summary: dict, key: str) -> float | None:
 
 
 def run_ablation(
-    configs: list[str | None], over: list[str], seeds: int, out: str | Path, registry, sets: list[str] = (), log=print
+    configs: list[str | None],
+    over: list[str],
+    seeds: int,
+    out: str | Path,
+    registry,
+    sets: list[str] = (),
+    log=print,
+    plan: bool = False,
 ) -> dict:
-    """Run every (dataset, variant, seed); write ``ablation.json`` and ``ablation.md`` into ``out``."""
+    """Run every (dataset, variant, seed); write ``ablation.json`` and ``ablation.md`` into ``out``. ``plan``: only
+    say, run by run, which stages would be reused and which would run; returns ``{"plan": [...]}``, writes nothing."""
     from cogrobot.experiment.stages import run_experiment
 
     out = Path(out)
@@ -111,6 +119,13 @@ def run_ablation(
                 dry_check(cfg, registry, what)
                 run_dir = out / dataset / label(variant).replace("=", "-").replace(",", "_") / f"seed{s}"
                 jobs.append((dataset, variant, s, cfg, run_dir))
+    if plan:
+        plans = []
+        for dataset, variant, s, cfg, run_dir in jobs:
+            log(f"== {dataset} | {label(variant)} | seed {s} -> {run_dir}")
+            ctx = run_experiment(cfg, run_dir, registry=registry, plan=True, log=log)
+            plans.append({"run_dir": str(run_dir), "stages": ctx.plan})
+        return {"plan": plans}
     rows = []
     for dataset, variant, s, cfg, run_dir in jobs:
         log(f"== {dataset} | {label(variant)} | seed {s} -> {run_dir}")

@@ -71,6 +71,8 @@ class RunContext:
     #: Whether the stage now running runs because a stage before it ran (or ``--force``): a training then starts
     #: over instead of resuming the checkpoints it made from the old inputs (a killed run resumes).
     restart: bool = False
+    #: With ``run_pipeline(plan=True)``: stage name -> "reused" or "run", what a run would do.
+    plan: dict[str, str] = field(default_factory=dict)
 
     @property
     def config(self) -> RunConfig:
@@ -281,16 +283,22 @@ def run_pipeline(
     registry,
     stages: list[Stage],
     force: bool = False,
+    plan: bool = False,
     log: Callable[[str], None] = print,
 ) -> RunContext:
     """Resolve ``config``, prepare the run directory and run (or reuse) each enabled stage in order.
 
-    ``cogrobot run``'s stages are :func:`cogrobot.experiment.stages.run_experiment`'s.
+    ``cogrobot run``'s stages are :func:`cogrobot.experiment.stages.run_experiment`'s. ``plan``: decide every
+    stage as a run would (reused, or to run and why) and say so, writing and running nothing; the decisions are
+    in ``ctx.plan`` (stage name -> ``"reused"`` or ``"run"``).
     """
     with Assembler(config, registry) as assembler:
         config = assembler.config
         run = RunDir(run_dir if run_dir else Path(config.output_dir) / config.name)
-        run.open(config, force)
+        if plan:
+            run.check(config, force)
+        else:
+            run.open(config, force)
         ctx = RunContext(assembler, run, log)
         keys: dict[str, str] = {}
         ran: set[str] = set()  # stages run (not reused) this time: the stages after them run too
@@ -322,7 +330,7 @@ def run_pipeline(
                     problems.append(problem)
                     continue
                 ctx.results[stage.name] = record["result"]
-                if record_file != done or record is not recorded:  # the run's record, where the output is now
+                if not plan and (record_file != done or record is not recorded):  # the run's record, where it is now
                     write_json(done, {**record, "path": os.path.abspath(out)})
                 log(f"[{stage.name}] reused ({record['seconds']:.1f} s when it ran)")
                 break
@@ -332,10 +340,22 @@ def run_pipeline(
                     log(f"[{stage.name}] reused from the cache's record, changed since this run's ({problems[0]}): "
                         "the stages after it are recomputed")  # fmt: skip
                     ran.add(stage.name)
+                ctx.plan[stage.name] = "reused"
                 continue
             if problems:
                 log(f"[{stage.name}] not reused: {problems[-1]}")
             ran.add(stage.name)
+            if plan:
+                why = (
+                    "forced"
+                    if force
+                    else f"after {', '.join(upstream_ran)}"
+                    if upstream_ran
+                    else "no record of its key"
+                )
+                log(f"[{stage.name}] would run ({why if not problems else 'its outputs changed'})")
+                ctx.plan[stage.name], ctx.results[stage.name] = "run", {}
+                continue
             log(f"[{stage.name}] running")
             run.event(stage=stage.name, event="start")
             out.mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,7 @@ import numpy as np
 
 from cogrobot.assembler import Assembler
 from cogrobot.config import RunConfig
+from cogrobot.config.run import without_added
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.experiment.pipeline import RunContext, Stage, run_pipeline
 from cogrobot.rundir import RunDir
@@ -67,7 +68,7 @@ _BOOKKEEPING = ("progress", "log_every", "checkpoint_every", "keep_last", "num_w
 
 def _train_fingerprint(task: str, config: RunConfig) -> str:
     """The training settings ``task`` really uses: ``train`` with its ``per_task`` entry applied."""
-    data = config.train.for_task(task).model_dump(mode="json")
+    data = without_added(config.train.for_task(task).model_dump(mode="json"), "train")
     return _hash(json.dumps({k: v for k, v in data.items() if k not in _BOOKKEEPING}, sort_keys=True))
 
 
@@ -299,6 +300,9 @@ def default_stages() -> list[Stage]:
     ]
 
 
-def run_experiment(config: RunConfig, run_dir=None, *, registry, force: bool = False, log=print) -> RunContext:
-    """``cogrobot run``: the stages above over ``run_dir`` (default ``<output_dir>/<name>``)."""
-    return run_pipeline(config, run_dir, registry=registry, stages=default_stages(), force=force, log=log)
+def run_experiment(
+    config: RunConfig, run_dir=None, *, registry, force: bool = False, plan: bool = False, log=print
+) -> RunContext:
+    """``cogrobot run``: the stages above over ``run_dir`` (default ``<output_dir>/<name>``); ``plan``: only say
+    which stages would be reused and which would run (:func:`~cogrobot.experiment.pipeline.run_pipeline`)."""
+    return run_pipeline(config, run_dir, registry=registry, stages=default_stages(), force=force, plan=plan, log=log)
