@@ -205,7 +205,7 @@ class RunDir:
                     f"{self.root}: made by cogrobot {meta.get('cogrobot')}, this is {__version__}; "
                     "use another --run-dir or --force to start it over"
                 )
-            if meta.get("config_digest") != config.digest():
+            if meta.get("config_digest") not in config.digests():
                 raise ConfigError(
                     f"{self.root}: holds a run of a different config ({meta.get('config_digest')} vs "
                     f"{config.digest()}); use another --run-dir or --force to start it over"

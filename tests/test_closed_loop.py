@@ -236,6 +236,16 @@ def test_eval_table_paired_difference_to_a_baseline(tmp_path):
     assert "| ours | +25.0 [-3.7, +53.7] |" in res.output  # blocks +50, +50, +50, 0, 0, 0: t over 6 blocks
     res = run(main, ["eval-table", *both[:3], "--label", "DP", "--label", "DP", "--label", "ours", "--baseline", "DP"])
     assert res.exit_code == 2 and "pairs pooled evaluations one by one: 1 evaluations against 2" in res.output
+    from cogrobot.control.closed_loop import success_table
+    from cogrobot.core.errors import ConfigError
+
+    def bare(per_seed):  # no episodes_detail: only the counts can be checked
+        return {"task": "lift", "per_seed": per_seed, "successes": 0, "episodes": len(per_seed),
+                "mean": float(np.mean(per_seed)), "std": 0.0}  # fmt: skip
+
+    with pytest.raises(ConfigError, match=r"seeds per evaluation differ: \[2, 4\] against the baseline's \[4, 2\]"):
+        success_table([bare([0, 1]), bare([0, 1, 1, 1]), bare([0, 0, 0, 0]), bare([1, 1])],
+                      ["ours", "ours", "DP", "DP"], "DP")  # fmt: skip
 
 
 # -- cogrobot eval --workers: episodes in worker processes -----------------------------------------

@@ -325,6 +325,12 @@ def test_plan_says_what_a_run_would_do_and_writes_nothing(tmp_path):
                        log=lambda m: None)  # fmt: skip
     assert calls == [] and set(ctx.plan.values()) == {"reused"}
     assert {p: p.read_bytes() for p in (tmp_path / "a").rglob("done.json")} == records
+    planned = set()  # a job of several runs (an ablation): the shared stage the first would make, the next reuses
+    first = run_pipeline(cfg(tmp_path, "seed=5"), tmp_path / "p1", registry=get_registry(), stages=make_stages(calls),
+                         plan=True, planned=planned, log=lambda m: None)  # fmt: skip
+    second = run_pipeline(cfg(tmp_path, "seed=5", "conditioner.type=none"), tmp_path / "p2", registry=get_registry(),
+                          stages=make_stages(calls), plan=True, planned=planned, log=lambda m: None)  # fmt: skip
+    assert first.plan["data"] == "run" and second.plan == {"data": "reused", "train": "run", "score": "run"}
     other = cfg(tmp_path, "seed=3")  # another config in that folder: refused as a run would be
     with pytest.raises(Exception, match="holds a run of a different config"):
         run_pipeline(other, tmp_path / "a", registry=get_registry(), stages=make_stages(calls), plan=True)
@@ -347,3 +353,42 @@ def test_a_field_added_later_keeps_old_runs_their_digest_at_its_old_behaviour():
     last = load_config(None, sets=["train.export=last"])
     assert last.digest() != new.digest() and last.digest("train") != new.digest("train")
     assert _train_fingerprint("text-to-flow", last) != _train_fingerprint("text-to-flow", new)
+    section = new.train.for_task("text-to-flow").model_dump(mode="json")
+    del section["export"]  # the fingerprint of a training made before the field
+    kept = {k: v for k, v in section.items() if k not in stages_bookkeeping()}
+    assert (
+        _train_fingerprint("text-to-flow", new)
+        == hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()[:16]
+    )
+
+
+def stages_bookkeeping():
+    from cogrobot.experiment.stages import _BOOKKEEPING
+
+    return _BOOKKEEPING
+
+
+def test_a_run_made_while_an_added_field_was_still_hashed_is_reused(tmp_path):
+    """Runs made after a field came and before its ADDED_FIELDS entry recorded digests with the field in: they are
+    matched too (their run directory and every stage record), not refused or recomputed."""
+    from cogrobot.config.run import raw_digests
+
+    def stages(calls):
+        made = make_stages(calls)
+        made[1] = Stage("train", made[1].run, reads=("train",), shared=True)  # a stage whose key hashes train
+        return made
+
+    def run(calls, logs):
+        return run_pipeline(
+            cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=stages(calls), log=logs.append
+        )
+
+    assert len(cfg(tmp_path).digests()) == 2, "train.export at best: two digests, or this test checks nothing"
+    calls, logs = [], []
+    with raw_digests():  # as the code between the field and its entry digested
+        run(calls, logs)
+    assert calls == ["data", "train", "score"]
+    calls.clear()
+    ctx = run(calls, logs)
+    assert calls == [], logs
+    assert ctx.outputs["train"].is_dir(), "the shared stage read from the cache folder of its raw key"

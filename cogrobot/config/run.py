@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -30,15 +31,33 @@ SLOTS = tuple(INTERFACES)
 #: existed. Holding that value, a field is left out of every digest (the run directory's config digest, the
 #: stages' keys, the trainings' fingerprints), so a run or cache made before the field stays itself and is reused
 #: rather than recomputed; any other value is a new config. Add an entry with every such field (a field whose
-#: old behaviour no value reproduces needs none: its runs are then redone, as they must be).
+#: old behaviour no value reproduces needs none: its runs are then redone, as they must be). Runs made after a
+#: field came and before its entry hashed it in: :func:`raw_digests` gives their digests, which a run directory
+#: and the stages' records are also matched against (cogrobot.rundir.RunDir.check, cogrobot.experiment.pipeline).
+#: Entries are ``section.field`` (two parts).
 ADDED_FIELDS: dict[str, Any] = {
     "train.export": "best",  # 4747def: before it, a training that scored held-out data exported its best weights
 }
+assert all(path.count(".") == 1 for path in ADDED_FIELDS), "ADDED_FIELDS entries are section.field"
+_RAW = {"on": False}
+
+
+@contextmanager
+def raw_digests():
+    """Within the block every digest hashes the config as it is, added fields included: the digests of runs
+    made between a field's arrival and its :data:`ADDED_FIELDS` entry."""
+    saved, _RAW["on"] = _RAW["on"], True
+    try:
+        yield
+    finally:
+        _RAW["on"] = saved
 
 
 def without_added(data: dict, section: str = "") -> dict:
     """``data`` (a config dump, or the ``section`` of one, e.g. ``train``) without the :data:`ADDED_FIELDS` that
-    hold their old behaviour's value: what a digest hashes."""
+    hold their old behaviour's value: what a digest hashes (unchanged inside :func:`raw_digests`)."""
+    if _RAW["on"]:
+        return dict(data)
     out = dict(data)
     for path, old in ADDED_FIELDS.items():
         head, _, key = path.rpartition(".")
@@ -109,6 +128,13 @@ class RunConfig(BaseModel):
         if fields:
             data = {f: data[f] for f in fields}
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+    def digests(self) -> tuple[str, ...]:
+        """Every digest this config may have been recorded under: :meth:`digest`, and its digest inside
+        :func:`raw_digests` (a run made while an added field was still hashed)."""
+        with raw_digests():
+            raw = self.digest()
+        return tuple(dict.fromkeys((self.digest(), raw)))
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)

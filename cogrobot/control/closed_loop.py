@@ -531,6 +531,7 @@ def pooled_summary(summaries: list[dict]) -> dict:
         "wilson_95": list(wilson_interval(wins, n)),
         "episodes_detail": detail if all(s.get("episodes_detail") for s in summaries) else [],
         "pooled": len(summaries),
+        "pooled_seeds": [len(s.get("per_seed") or []) for s in summaries],
     }
 
 
@@ -554,6 +555,12 @@ def paired_by_seed(method: dict, base: dict) -> dict:
         raise ConfigError(
             f"paired difference pairs pooled evaluations one by one: {method.get('pooled', 1)} evaluations against "
             f"{base.get('pooled', 1)} of the baseline (task {method.get('task')}); give the baseline as many"
+        )
+    if method.get("pooled_seeds") != base.get("pooled_seeds"):
+        raise ConfigError(
+            f"paired difference pairs pooled evaluations one by one, but their seeds per evaluation differ: "
+            f"{method.get('pooled_seeds')} against the baseline's {base.get('pooled_seeds')} "
+            f"(task {method.get('task')})"
         )
     if not a or not b or len(a) != len(b):
         raise ConfigError(

@@ -120,10 +120,10 @@ def run_ablation(
                 run_dir = out / dataset / label(variant).replace("=", "-").replace(",", "_") / f"seed{s}"
                 jobs.append((dataset, variant, s, cfg, run_dir))
     if plan:
-        plans = []
+        plans, planned = [], set()  # the shared stages an earlier run would make: the later ones reuse them
         for dataset, variant, s, cfg, run_dir in jobs:
             log(f"== {dataset} | {label(variant)} | seed {s} -> {run_dir}")
-            ctx = run_experiment(cfg, run_dir, registry=registry, plan=True, log=log)
+            ctx = run_experiment(cfg, run_dir, registry=registry, plan=True, planned=planned, log=log)
             plans.append({"run_dir": str(run_dir), "stages": ctx.plan})
         return {"plan": plans}
     rows = []

@@ -34,6 +34,7 @@ from pathlib import Path
 
 from cogrobot.assembler import Assembler
 from cogrobot.config import RunConfig
+from cogrobot.config.run import raw_digests
 from cogrobot.data.hashing import hash_files
 from cogrobot.io import write_json
 from cogrobot.rundir import RunDir, stage_cache
@@ -284,13 +285,15 @@ def run_pipeline(
     stages: list[Stage],
     force: bool = False,
     plan: bool = False,
+    planned: set[str] | None = None,
     log: Callable[[str], None] = print,
 ) -> RunContext:
     """Resolve ``config``, prepare the run directory and run (or reuse) each enabled stage in order.
 
     ``cogrobot run``'s stages are :func:`cogrobot.experiment.stages.run_experiment`'s. ``plan``: decide every
     stage as a run would (reused, or to run and why) and say so, writing and running nothing; the decisions are
-    in ``ctx.plan`` (stage name -> ``"reused"`` or ``"run"``).
+    in ``ctx.plan`` (stage name -> ``"reused"`` or ``"run"``). ``planned``: the shared stages (``name-key``) earlier
+    plans of the same job (an ablation's runs) would make: here they count as reused; this plan adds its own.
     """
     with Assembler(config, registry) as assembler:
         config = assembler.config
@@ -301,6 +304,7 @@ def run_pipeline(
             run.open(config, force)
         ctx = RunContext(assembler, run, log)
         keys: dict[str, str] = {}
+        raw_keys: dict[str, str] = {}
         ran: set[str] = set()  # stages run (not reused) this time: the stages after them run too
         previous = ""
         enabled = [stage for stage in stages if stage.enabled(assembler)]
@@ -310,19 +314,26 @@ def run_pipeline(
             after = stage.after if stage.after is not None else ((previous,) if previous else ())
             fingerprint = stage.fingerprint(assembler) if stage.fingerprint else ""
             key = stage_key(config, stage, ",".join(keys[a] for a in after if a in keys), fingerprint)
-            keys[stage.name], previous = key, stage.name
+            with raw_digests():  # the key a run made while an added field was still hashed recorded
+                raw_print = stage.fingerprint(assembler) if stage.fingerprint else ""
+                raw_key = stage_key(config, stage, ",".join(raw_keys[a] for a in after if a in raw_keys), raw_print)
+            keys[stage.name], raw_keys[stage.name], previous = key, raw_key, stage.name
             done = run.done_file(stage.name)
             out = stage_cache(config.output_dir, stage.name, key) if stage.shared else done.parent
             ctx.outputs[stage.name] = out
             upstream_ran = [a for a in after if a in ran]
             problems = []  # of the records tried, in order
-            # the run's own record, then (a shared stage) the cache's: another run may have remade the cache since
-            for record_file in (
-                ((done, out / "done.json") if stage.shared else (done,)) if not (force or upstream_ran) else ()
-            ):
-                recorded = _reusable(record_file, key)
+            # the run's own record, then (a shared stage) the cache's: another run may have remade the cache since;
+            # under this config's key, then under its raw key (:func:`cogrobot.config.run.raw_digests`)
+            tries = []
+            for k in dict.fromkeys((key, raw_key)) if not (force or upstream_ran) else ():
+                o = stage_cache(config.output_dir, stage.name, k) if stage.shared else done.parent
+                tries += [(done, k, o), (o / "done.json", k, o)] if stage.shared else [(done, k, o)]
+            for record_file, k, o in tries:
+                recorded = _reusable(record_file, k)
                 if recorded is None:
                     continue
+                out = ctx.outputs[stage.name] = o
                 record = moved_record(recorded, out, None if stage.shared else run.root)
                 problem = None if out.is_dir() else f"{out} is missing"
                 problem = problem or output_problem(record, run.root, stage.output_paths(ctx, out))
@@ -344,8 +355,17 @@ def run_pipeline(
                 continue
             if problems:
                 log(f"[{stage.name}] not reused: {problems[-1]}")
+            out = ctx.outputs[stage.name] = (
+                stage_cache(config.output_dir, stage.name, key) if stage.shared else done.parent
+            )
+            if plan and planned is not None and stage.shared and f"{stage.name}-{key}" in planned:
+                log(f"[{stage.name}] reused (made by an earlier run of this job)")
+                ctx.plan[stage.name], ctx.results[stage.name] = "reused", {}
+                continue
             ran.add(stage.name)
             if plan:
+                if planned is not None and stage.shared:
+                    planned.add(f"{stage.name}-{key}")
                 why = (
                     "forced"
                     if force

@@ -301,8 +301,11 @@ def default_stages() -> list[Stage]:
 
 
 def run_experiment(
-    config: RunConfig, run_dir=None, *, registry, force: bool = False, plan: bool = False, log=print
+    config: RunConfig, run_dir=None, *, registry, force: bool = False, plan: bool = False, planned=None, log=print
 ) -> RunContext:
     """``cogrobot run``: the stages above over ``run_dir`` (default ``<output_dir>/<name>``); ``plan``: only say
     which stages would be reused and which would run (:func:`~cogrobot.experiment.pipeline.run_pipeline`)."""
-    return run_pipeline(config, run_dir, registry=registry, stages=default_stages(), force=force, plan=plan, log=log)
+    stages = default_stages()
+    return run_pipeline(
+        config, run_dir, registry=registry, stages=stages, force=force, plan=plan, planned=planned, log=log
+    )
