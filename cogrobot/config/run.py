@@ -34,7 +34,8 @@ SLOTS = tuple(INTERFACES)
 #: old behaviour no value reproduces needs none: its runs are then redone, as they must be). Runs made after a
 #: field came and before its entry hashed it in: :func:`raw_digests` gives their digests, which a run directory
 #: and the stages' records are also matched against (cogrobot.rundir.RunDir.check, cogrobot.experiment.pipeline).
-#: Entries are ``section.field`` (two parts).
+#: Entries are ``section.field`` (two parts). tests/test_config_fields.py fails when a section gains a field, to
+#: say so here.
 ADDED_FIELDS: dict[str, Any] = {
     "train.export": "best",  # 4747def: before it, a training that scored held-out data exported its best weights
 }
