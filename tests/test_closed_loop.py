@@ -236,6 +236,8 @@ def test_eval_table_paired_difference_to_a_baseline(tmp_path):
     assert "| ours | +25.0 [-3.7, +53.7] |" in res.output  # blocks +50, +50, +50, 0, 0, 0: t over 6 blocks
     res = run(main, ["eval-table", *both[:3], "--label", "DP", "--label", "DP", "--label", "ours", "--baseline", "DP"])
     assert res.exit_code == 2 and "pairs pooled evaluations one by one: 1 evaluations against 2" in res.output
+    res = run(main, ["eval-table", str(tmp_path / "dp.json"), str(tmp_path / "dp1.json")])  # default labels
+    assert "| x / p | 33.3 ± 28.9 (2/6;" in res.output and "| x / p (2) |" in res.output, "not pooled: made unique"
     from cogrobot.control.closed_loop import success_table
     from cogrobot.core.errors import ConfigError
 

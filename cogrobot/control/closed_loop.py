@@ -471,13 +471,19 @@ def success_table(summaries: list[dict], labels: list[str] | None = None, baseli
     paired by seed: the mean over seeds of (rate - baseline rate) with a 95% t-interval over seeds.
     Pairing needs matched initial states: both evaluations must have run the same simulator seeds.
 
-    Several evaluations of one row on one task (the same label twice, e.g. two training seeds) are pooled
+    Several evaluations of one row on one task (the same label given twice, e.g. two training seeds) are pooled
     (:func:`pooled_summary`): their seeds become blocks, and a paired difference pairs the i-th evaluation
-    with the baseline's i-th on that task, so both need the same number of evaluations there.
+    with the baseline's i-th on that task, so both need the same number of evaluations there. Default labels
+    are made unique instead (``act / none (2)``): a policy type and planner do not say two runs are one method.
     """
     from cogrobot.core.errors import ConfigError
 
-    labels = labels or [f"{s.get('policy_type', s.get('policy', '?'))} / {s.get('planner', '?')}" for s in summaries]
+    if not labels:
+        labels, seen = [], {}
+        for s in summaries:
+            name = f"{s.get('policy_type', s.get('policy', '?'))} / {s.get('planner', '?')}"
+            seen[name, s.get("task")] = n = seen.get((name, s.get("task")), 0) + 1
+            labels.append(name if n == 1 else f"{name} ({n})")
     tasks = list(dict.fromkeys(s.get("task", "?") for s in summaries))
     grouped: dict[str, dict[str, list[dict]]] = {}
     for label, s in zip(labels, summaries):
