@@ -50,8 +50,11 @@ def test_prune_keeps_the_newest_checkpoint_of_finished_trainings_only(tmp_path):
     assert (done / "model/model.safetensors").is_file() and (shared / "latents/abc").is_dir(), "latents only if asked"
     assert "3 trainings; deleted 0.00 GB" in res.output
 
+    own = tmp_path / "runs/d/train/latents/abc"  # a run's own latent cache (a shipped autoencoder, none linked)
+    own.mkdir(parents=True)
+    (own / "video.safetensors").write_bytes(b"l" * 500)
     res = runner.invoke(main, ["train", "prune", str(tmp_path / "runs"), "--latents"])
-    assert res.exit_code == 0 and not (shared / "latents").exists()
+    assert res.exit_code == 0 and not (shared / "latents").exists() and not own.exists(), res.output
     assert runner.invoke(main, ["train", "prune", str(tmp_path / "runs"), "--keep", "0"]).exit_code == 2
 
 

@@ -262,7 +262,8 @@ def prune_trainings(
 ) -> list[dict[str, Any]]:
     """Free the disk that finished trainings under ``roots`` hold beside their result: every checkpoint but the
     newest ``keep`` (a resumed or extended training continues from the newest) and, with ``latents``, the
-    latents cached beside an autoencoder (encoded again when a training next asks for them). A training
+    latents cached beside an autoencoder or in a run's own ``train/latents`` (encoded again when a training
+    next asks for them). A training
     (``<run>/train/<task>``) is finished once it has exported its weights and written its summary; any other
     (running, killed) keeps everything. Linked folders are not followed: a run's link to a shared training is
     pruned where that training lies. ``dry_run``: remove nothing. A finished stage of ``cogrobot run`` stays
@@ -275,13 +276,22 @@ def prune_trainings(
     if keep < 1:
         raise ValueError(f"keep {keep}: a training keeps at least its newest checkpoint (1 or more)")
     found: dict[Path, Path] = {}  # resolved -> as found (a root given twice, or through a link, counts once)
+    caches: dict[Path, Path] = {}  # a run's own latent cache (<run>/train/latents, no autoencoder of its own)
     for root in roots:
         for folder, dirs, _ in os.walk(os.path.abspath(root)):
             dirs[:] = sorted(d for d in dirs if not os.path.islink(os.path.join(folder, d)))
             here = Path(folder)
             if here.parent.name == "train" and ((here / "checkpoints").is_dir() or (here / "latents").is_dir()):
                 found.setdefault(here.resolve(), here)
+            elif latents and here.name == "latents" and here.parent.name == "train":
+                caches.setdefault(here.resolve(), here)
+                dirs[:] = []
     records = []
+    for cache in sorted(caches.values()):
+        size = _size(cache)
+        if not dry_run:
+            shutil.rmtree(cache, ignore_errors=True)
+        records.append({"train_dir": str(cache), "finished": True, "removed": [str(cache)], "bytes": size})
     for root in sorted(found.values()):
         train_dir = TrainDir(root)
         finished = training_finished(train_dir)
