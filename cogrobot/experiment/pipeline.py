@@ -319,15 +319,18 @@ def run_pipeline(
                 raw_key = stage_key(config, stage, ",".join(raw_keys[a] for a in after if a in raw_keys), raw_print)
             keys[stage.name], raw_keys[stage.name], previous = key, raw_key, stage.name
             done = run.done_file(stage.name)
-            out = stage_cache(config.output_dir, stage.name, key) if stage.shared else done.parent
-            ctx.outputs[stage.name] = out
+
+            def folder(k: str, stage=stage, done=done) -> Path:  # where the stage's output of key k lies
+                return stage_cache(config.output_dir, stage.name, k) if stage.shared else done.parent
+
+            out = ctx.outputs[stage.name] = folder(key)
             upstream_ran = [a for a in after if a in ran]
             problems = []  # of the records tried, in order
             # the run's own record, then (a shared stage) the cache's: another run may have remade the cache since;
             # under this config's key, then under its raw key (:func:`cogrobot.config.run.raw_digests`)
             tries = []
             for k in dict.fromkeys((key, raw_key)) if not (force or upstream_ran) else ():
-                o = stage_cache(config.output_dir, stage.name, k) if stage.shared else done.parent
+                o = folder(k)
                 tries += [(done, k, o), (o / "done.json", k, o)] if stage.shared else [(done, k, o)]
             for record_file, k, o in tries:
                 recorded = _reusable(record_file, k)
@@ -355,9 +358,7 @@ def run_pipeline(
                 continue
             if problems:
                 log(f"[{stage.name}] not reused: {problems[-1]}")
-            out = ctx.outputs[stage.name] = (
-                stage_cache(config.output_dir, stage.name, key) if stage.shared else done.parent
-            )
+            out = ctx.outputs[stage.name] = folder(key)  # a raw-key record tried above may have moved it
             if plan and planned is not None and stage.shared and f"{stage.name}-{key}" in planned:
                 log(f"[{stage.name}] reused (made by an earlier run of this job)")
                 ctx.plan[stage.name], ctx.results[stage.name] = "reused", {}

@@ -286,24 +286,22 @@ def prune_trainings(
             elif latents and here.name == "latents" and here.parent.name == "train":
                 caches.setdefault(here.resolve(), here)
                 dirs[:] = []
-    records = []
-    for cache in sorted(caches.values()):
-        size = _size(cache)
-        if not dry_run:
-            shutil.rmtree(cache, ignore_errors=True)
-        records.append({"train_dir": str(cache), "finished": True, "removed": [str(cache)], "bytes": size})
+    plans = [(cache, True, [cache]) for cache in sorted(caches.values())]  # (folder, finished, what goes)
     for root in sorted(found.values()):
         train_dir = TrainDir(root)
         finished = training_finished(train_dir)
         removed = list_checkpoints(train_dir.checkpoints)[:-keep] if finished else []
         if finished and latents and train_dir.latents.is_dir():
             removed.append(train_dir.latents)
+        plans.append((root, finished, removed))
+    records = []
+    for where, finished, removed in plans:
         size = sum(_size(p) for p in removed)
         if not dry_run:
             for p in removed:
                 shutil.rmtree(p, ignore_errors=True)  # a trainer may be deleting its own old ones too
         records.append(
-            {"train_dir": str(root), "finished": finished, "removed": [str(p) for p in removed], "bytes": size}
+            {"train_dir": str(where), "finished": finished, "removed": [str(p) for p in removed], "bytes": size}
         )
     return records
 
