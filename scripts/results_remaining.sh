@@ -10,10 +10,37 @@
 #   multi-view demos (data/demos/TASK-mv, 6000 steps), each row right after its training; then the table
 #   (scripts/results17_table.sh).
 # video: issue 15 item 5, the video ablation's training seeds 1 and 2 on both tasks (seed 0's stages reused).
+# issue17-tal, issue17-tc: only issue 17's rows that no session has run yet, one lane per task (DP3 with colour and
+#   rdt-small on two-arm-lift; rdt-small on transfer-cube), for a checkout whose runs/ and data/ are gone.
+# A missing demonstration set is recorded first (the same seeds 0-99, so the same episodes as every earlier row:
+# the simulators are deterministic); two-arm-lift's one set has geometry and the three extra cameras, and
+# data/demos/two-arm-lift-mv is a link to it.
 cd "$(dirname "$0")/.."
 set -e
 P=runs/results15/policy
+demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
+  local cams sim
+  case $1 in
+    two-arm-lift) cams=agentview,robot0_eye_in_hand,robot1_eye_in_hand; sim=robosuite ;;
+    transfer-cube) cams=top,left_wrist,right_wrist; sim=aloha ;;
+  esac
+  [ -f data/demos/$1/episode_0099.hdf5 ] && [ -e data/demos/$1-mv ] && return 0  # a killed recording resumes
+  mkdir -p data/demos runs/logs
+  MUJOCO_GL=egl OMP_NUM_THREADS=1 /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 sim demos --sim $sim \
+    --task $1 --episodes 100 --geometry --extra-cameras $cams --out data/demos/$1 >> runs/logs/demos-$1.log 2>&1
+  [ -e data/demos/$1-mv ] || ln -s $1 data/demos/$1-mv
+}
 case $1 in
+  issue17-tal)
+    demos two-arm-lift
+    STEPS=6000 scripts/results15_policy.sh dp3-color two-arm-lift 0
+    scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3-color
+    STEPS=6000 scripts/results15_policy.sh rdt-small two-arm-lift 0
+    scripts/results15_closed_loop.sh two-arm-lift 10 10 rdt ;;
+  issue17-tc)
+    demos transfer-cube
+    STEPS=6000 scripts/results15_policy.sh rdt-small transfer-cube 0
+    scripts/results15_closed_loop.sh transfer-cube 10 10 rdt ;;
   issue15)
     STEPS=4500 EXTRA="--set train.export=last" scripts/results15_policy.sh act two-arm-lift 1
     STEPS=2000 TAG=-ft INIT=$P/two-arm-lift-act-s1/train/policy/model EXTRA="--set train.export=last" \
@@ -42,5 +69,5 @@ case $1 in
       scripts/results15_video.sh $t 3
       for f in md json; do cp runs/results15/video/ablation.$f runs/results15/video/ablation-$t-3seeds.$f; done
     done ;;
-  *) echo "usage: $0 issue15 | issue17 | video"; exit 2 ;;
+  *) echo "usage: $0 issue15 | issue17 | issue17-tal | issue17-tc | video"; exit 2 ;;
 esac
