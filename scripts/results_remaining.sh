@@ -10,8 +10,8 @@
 #   multi-view demos (data/demos/TASK-mv, 6000 steps), each row right after its training; then the table
 #   (scripts/results17_table.sh).
 # video: issue 15 item 5, the video ablation's training seeds 1 and 2 on both tasks (seed 0's stages reused).
-# issue17-tal, issue17-tc: only issue 17's rows that no session has run yet, one lane per task (DP3 with colour and
-#   rdt-small on two-arm-lift; rdt-small on transfer-cube), for a checkout whose runs/ and data/ are gone.
+# issue17-tal, issue17-tc: only issue 17's rows that no session has run yet (DP3 with colour on two-arm-lift,
+#   rdt-small on both), in two lanes of about equal length, for a checkout whose runs/ and data/ are gone.
 # A missing demonstration set is recorded first (the same seeds 0-99, so the same episodes as every earlier row:
 # the simulators are deterministic); two-arm-lift's one set has geometry and the three extra cameras, and
 # data/demos/two-arm-lift-mv is a link to it.
@@ -31,39 +31,17 @@ demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
   [ -e data/demos/$1-mv ] || ln -s $1 data/demos/$1-mv
 }
 case $1 in
-  issue17-tal)
+  issue17-tal)  # DP3 with colour trained, then rdt-small and its row; DP3 colour's row ends the tc lane
     demos two-arm-lift
     STEPS=6000 scripts/results15_policy.sh dp3-color two-arm-lift 0
-    scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3-color
     STEPS=6000 scripts/results15_policy.sh rdt-small two-arm-lift 0
     scripts/results15_closed_loop.sh two-arm-lift 10 10 rdt ;;
-  issue17-tc)
+  issue17-tc)  # run beside issue17-tal (the two lanes take about as long): its last row waits for that lane's DP3
     demos transfer-cube
     STEPS=6000 scripts/results15_policy.sh rdt-small transfer-cube 0
-    scripts/results15_closed_loop.sh transfer-cube 10 10 rdt ;;
-  issue15)
-    STEPS=4500 EXTRA="--set train.export=last" scripts/results15_policy.sh act two-arm-lift 1
-    STEPS=2000 TAG=-ft INIT=$P/two-arm-lift-act-s1/train/policy/model EXTRA="--set train.export=last" \
-      scripts/results15_policy.sh goal-act two-arm-lift 1
-    SEED=1 scripts/results15_closed_loop.sh two-arm-lift 10 10 dp act gact-flow
-    STEPS=4500 EXTRA="--set train.export=last --set train.patience=20" scripts/results15_policy.sh act transfer-cube 1
-    STEPS=2000 TAG=-ft INIT=$P/transfer-cube-act-s1/train/policy/model EXTRA="--set train.export=last" \
-      scripts/results15_policy.sh goal-act transfer-cube 1
-    SEED=1 BASELINE="ACT (temporal ensembling)" scripts/results15_closed_loop.sh transfer-cube 10 10 act gact-flow
-    scripts/results15_closed_loop.sh two-arm-lift 10 10 gact-sft gact-oracle
-    scripts/results15_closed_loop.sh transfer-cube 10 10 gact-sft gact-oracle ;;
-  issue17)
-    STEPS=6000 scripts/results15_policy.sh dp3 two-arm-lift 0
-    scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3
-    for t in transfer-cube two-arm-lift; do
-      STEPS=6000 scripts/results15_policy.sh dp3-color $t 0
-      scripts/results15_closed_loop.sh $t 10 10 dp3-color
-    done
-    for t in transfer-cube two-arm-lift; do
-      STEPS=6000 scripts/results15_policy.sh rdt-small $t 0
-      scripts/results15_closed_loop.sh $t 10 10 rdt
-    done
-    scripts/results17_table.sh ;;
+    scripts/results15_closed_loop.sh transfer-cube 10 10 rdt
+    until [ -f $P/two-arm-lift-dp3-color-s0/train/policy/summary.json ]; do sleep 60; done
+    scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3-color ;;
   video)  # each ablation writes runs/results15/video/ablation.{md,json}: kept per task
     for t in two-arm-lift transfer-cube; do
       scripts/results15_video.sh $t 3
