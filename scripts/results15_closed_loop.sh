@@ -21,7 +21,9 @@
 #   baseline row label (default DP; it must be among the rows run)
 # Policies: runs/results15/policy/TASK-{diffusion-policy,goal-diffusion}-sSEED (SEED default 0); planners: the video
 # ablation's runs/results15/video/TASK/conditioner-{concat,none}/seed0. One torch thread, niced;
-# a row whose eval.json exists is skipped (delete it to rerun).
+# a row whose eval.json exists is skipped (delete it to rerun). Each row's eval.json is copied to
+# docs/evals/TASK-SEEDSxRUNS[-sSEED]/ROW.json, to commit: runs/ does not outlive a checkout, and eval-table reads
+# the copy as well (scripts/results17_table.sh).
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 t=$1; seeds=${2:-10}; runs=${3:-10}; shift; shift; shift
@@ -61,9 +63,11 @@ for row in $rows; do
     flow-planner-replan8) args="--policy $P/$t-goal-diffusion-$s-planner --planner $V/conditioner-concat/seed0 --replan-every 8" ;;
     *) echo "unknown row $row (dp dp3 dp3-color rdt act act-ft gact-oracle gact-flow gact-exact gact-sft flow sft oracle flow-planner flow-realft sft-planner flow-goal8 flow-replan8 flow-augment flow-planner-flow flow-planner-replan8)"; exit 2 ;;
   esac
-  [ -f $O/$row/eval.json ] && { echo "$O/$row: done"; continue; }
-  /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 eval $sim $args --seeds $seeds --runs $runs \
-    --out $O/$row >> runs/logs/closed-loop-$(basename $O)-$row.log 2>&1 || exit 1
+  if [ -f $O/$row/eval.json ]; then echo "$O/$row: done"; else
+    /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 eval $sim $args --seeds $seeds --runs $runs \
+      --out $O/$row >> runs/logs/closed-loop-$(basename $O)-$row.log 2>&1 || exit 1
+  fi
+  mkdir -p docs/evals/$(basename $O) && cp $O/$row/eval.json docs/evals/$(basename $O)/$row.json
 done
 labels=(); evals=()
 for row in dp dp3 dp3-color rdt act act-ft gact-flow gact-exact gact-sft gact-oracle flow flow-planner flow-planner-flow flow-planner-replan8 flow-realft flow-augment flow-goal8 flow-replan8 sft sft-planner oracle; do

@@ -8,7 +8,12 @@
 cd "$(dirname "$0")/.."
 out=${1:-runs/results15/closed-loop/issue17-table.md}
 evals=(); labels=()
-add() { [ -f "$1/eval.json" ] && { evals+=("$1"); labels+=(--label "$2"); }; return 0; }
+# a row's eval.json under runs/, else its committed copy docs/evals/TASK-10x10/ROW.json (runs/ does not outlive a
+# checkout; scripts/results15_closed_loop.sh makes the copy)
+add() {
+  local e=$1/eval.json; [ -f "$e" ] || e=docs/evals/$(basename "$(dirname "$1")")/$(basename "$1").json
+  [ -f "$e" ] && { evals+=("$e"); labels+=(--label "$2"); }; return 0
+}
 for t in transfer-cube two-arm-lift; do
   O=runs/results15/closed-loop/$t-10x10
   # transfer-cube's ACT: the stronger of its two, continued as long as goal-act trained (6500 steps; 89/100 against
