@@ -5,6 +5,7 @@ A crash or kill mid-write leaves the old file (or nothing), never half a file. A
 :class:`~cogrobot.core.errors.DiskFullError` naming the path being written. A finished folder replaces an
 older one with :func:`publish_dir` (an atomic exchange where the OS has one: a reader never finds neither);
 :func:`staged_dir` is the block that fills a temporary folder and publishes it, or removes it on an error.
+:func:`exclusive` holds a lock file, so that two processes do not make the same output at once.
 """
 
 from __future__ import annotations
@@ -171,3 +172,31 @@ def publish_dir(tmp: str | os.PathLike, final: str | os.PathLike) -> Path:
     os.replace(tmp, final)
     shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+@contextmanager
+def exclusive(path: str | os.PathLike, waiting=None) -> Iterator[None]:
+    """Hold an exclusive advisory lock on the file ``path`` (created if missing) for the block.
+
+    Another process asking for the same lock waits until the block ends; ``waiting()``, if given, is called once
+    before such a wait (to say so). The lock goes with the process, so a killed holder never leaves it taken.
+    Where the platform has no ``fcntl`` (Windows) the block runs unlocked.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not on the platforms this runs on
+        yield
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if waiting is not None:
+                waiting()
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)

@@ -126,6 +126,29 @@ def test_ablation_table_over_conditioners(tmp_path, tiny):
     assert f"- {against}" in (out / "ablation.md").read_text() and f"- {ssim}" in (out / "ablation.md").read_text()
 
 
+def test_an_ablation_shared_by_shards_then_tabled_reuses_every_run(tmp_path, tiny):
+    """`--shard I/N` runs every N-th run; the shards together make them all, and the call without --shard only
+    reuses them and writes the table. A bad shard is a one-line error naming the option."""
+    config = make_config(tmp_path, tiny)
+    out = tmp_path / "abl"
+    common = ["ablate", str(config), "--over", "conditioner=none,concat", "--out", str(out)]
+    made = []
+    for shard in ("0/2", "1/2"):
+        r = CliRunner().invoke(main, [*common, "--shard", shard], catch_exceptions=False)
+        assert r.exit_code == 0, r.output
+        assert f"shard {shard}: 1 runs done" in r.output and not (out / "ablation.md").exists(), r.output
+        made += [line.split(" -> ")[1] for line in r.output.splitlines() if line.startswith("== ")]
+    assert made == [str(out / "synthetic/conditioner-none/seed0"), str(out / "synthetic/conditioner-concat/seed0")]
+    r = CliRunner().invoke(main, common, catch_exceptions=False)
+    assert r.exit_code == 0 and "running" not in r.output and r.output.count("] reused") >= 8, r.output
+    assert [e["variant"] for e in json.loads((out / "ablation.json").read_text())["table"]] == [
+        "conditioner=none",
+        "conditioner=concat",
+    ]
+    r = CliRunner().invoke(main, [*common, "--shard", "2/2"])
+    assert r.exit_code == 2 and "--shard '2/2': expected I/N with 0 <= I < N" in r.output, r.output
+
+
 def test_ablation_checks_every_variant_before_training(tmp_path, tiny):
     """A bad value in the last variant fails at once, naming it and the valid choices; nothing is trained."""
     config = make_config(tmp_path, tiny)

@@ -64,6 +64,45 @@ def test_reuse_shared_cache_and_downstream_redo(tmp_path):
     assert calls == ["data", "train", "score"]
 
 
+def test_two_runs_at_once_make_a_shared_stage_once(tmp_path):
+    """Two runs needing the same shared stage at the same time (ablation shards: here threads, each holding its own
+    lock handle, as two processes would): the second waits while the first makes it, then reuses it."""
+    import threading
+
+    calls, second_log, errors = [], [], []
+    making, release = threading.Event(), threading.Event()
+
+    def data(ctx, out):
+        calls.append("data")
+        making.set()
+        assert release.wait(20)
+        (out / "artifact.txt").write_text("data")
+        return {}
+
+    def run(run_dir, log, *sets):
+        stages = [Stage("data", data, reads=("seed",), shared=True), Stage("train", lambda c, o: {}, reads=())]
+        try:
+            run_pipeline(cfg(tmp_path, *sets), run_dir, registry=get_registry(), stages=stages, log=log)
+        except Exception as exc:  # noqa: BLE001 - reported by the assertion below
+            errors.append(exc)
+
+    first = threading.Thread(target=run, args=(tmp_path / "a", lambda m: None))
+    first.start()
+    assert making.wait(20)
+    second = threading.Thread(target=run, args=(tmp_path / "b", second_log.append, "conditioner.type=none"))
+    second.start()
+    for _ in range(200):  # the second run says it waits, and does not make the stage itself
+        if any("[data] waiting for another run making it" in m for m in second_log):
+            break
+        second.join(0.05)
+    assert any("waiting for another run" in m for m in second_log) and calls == ["data"], second_log
+    release.set()
+    first.join(20)
+    second.join(20)
+    assert not errors, errors
+    assert calls == ["data"] and any(m.startswith("[data] reused") for m in second_log), second_log
+
+
 def test_killed_stage_resumes_from_last_completed(tmp_path):
     calls = []
     with pytest.raises(RuntimeError, match="train died"):

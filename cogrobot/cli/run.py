@@ -70,18 +70,34 @@ def run(config, run_dir, force, plan):
     help="Folder for the runs, their shared cache and the table.",
 )
 @click.option("--plan", is_flag=True, help="Only say, run by run, which stages would be reused and which would run.")
-def ablate(configs, over, seeds, sets, out, plan):
+@click.option(
+    "--shard",
+    default=None,
+    metavar="I/N",
+    help="Run only runs I, I+N, I+2N, ... (from 0, variant by variant, seed by seed), to share the ablation among N "
+    "processes on one --out; a stage two need is made once. Writes no table: run the same command without --shard "
+    "afterwards (every run reused) for it.",
+)
+def ablate(configs, over, seeds, sets, out, plan, shard):
     """Run CONFIGS (one per dataset; default: the embedded config) over variants and seeds; write a table."""
-    from cogrobot.experiment.ablate import run_ablation
+    from cogrobot.experiment.ablate import parse_shard, run_ablation
     from cogrobot.registry import get_registry
 
+    part = parse_shard(shard) if shard is not None else None
     result = run_ablation(
-        list(configs) or [None], list(over), seeds, out, get_registry(), list(sets), log=click.echo, plan=plan
-    )
+        list(configs) or [None], list(over), seeds, out, get_registry(), list(sets), log=click.echo, plan=plan,
+        shard=part,
+    )  # fmt: skip
     if plan:
         for p in result["plan"]:
             would = [name for name, what in p["stages"].items() if what == "run"]
             click.echo(f"{p['run_dir']}: would run {', '.join(would) or 'nothing (all reused)'}")
+        return
+    if part is not None:
+        click.echo(
+            f"shard {shard}: {len(result['runs'])} runs done; when every shard has finished, the same command "
+            "without --shard writes the table (reusing every run)"
+        )
         return
     click.echo((Path(out) / "ablation.md").read_text(), nl=False)
     click.echo(f"{len(result['runs'])} runs; table in {Path(out) / 'ablation.md'}")

@@ -88,6 +88,18 @@ def dry_check(cfg, registry, what: str):
         raise type(exc)(f"{what}: {exc}") from None
 
 
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"1/2"`` -> ``(1, 2)``: shard 1 of 2 runs jobs 1, 3, 5, ... of the ablation (numbered from 0)."""
+    index, sep, count = text.partition("/")
+    try:
+        i, n = int(index), int(count)
+    except ValueError:
+        i, n = -1, 0
+    if not sep or n < 1 or not 0 <= i < n:
+        raise ConfigError(f"--shard '{text}': expected I/N with 0 <= I < N, e.g. 0/2 and 1/2 for two processes")
+    return i, n
+
+
 def _metric(summary: dict, key: str) -> float | None:
     value = summary.get(key)
     return float(value) if isinstance(value, (int, float)) else None
@@ -102,9 +114,14 @@ def run_ablation(
     sets: list[str] = (),
     log=print,
     plan: bool = False,
+    shard: tuple[int, int] | None = None,
 ) -> dict:
     """Run every (dataset, variant, seed); write ``ablation.json`` and ``ablation.md`` into ``out``. ``plan``: only
-    say, run by run, which stages would be reused and which would run; returns ``{"plan": [...]}``, writes nothing."""
+    say, run by run, which stages would be reused and which would run; returns ``{"plan": [...]}``, writes nothing.
+
+    ``shard=(i, n)``: run only every n-th job from job i (in the order variant by variant, seed by seed), so n
+    processes share the work; a stage two of them need is made by one while the other waits (the pipeline's lock),
+    then reused. A shard writes no table: the same call without ``shard`` reuses every run and writes it."""
     from cogrobot.experiment.stages import run_experiment
 
     out = Path(out)
@@ -119,6 +136,8 @@ def run_ablation(
                 dry_check(cfg, registry, what)
                 run_dir = out / dataset / label(variant).replace("=", "-").replace(",", "_") / f"seed{s}"
                 jobs.append((dataset, variant, s, cfg, run_dir))
+    if shard is not None:
+        jobs = jobs[shard[0] :: shard[1]]
     if plan:
         plans, planned = [], set()  # the shared stages an earlier run would make: the later ones reuse them
         for dataset, variant, s, cfg, run_dir in jobs:
@@ -140,6 +159,8 @@ def run_ablation(
                 **{k: _metric(summary, k) for k, _ in COLUMNS},
             }
         )
+    if shard is not None:
+        return {"over": over, "seeds": seeds, "runs": rows, "shard": list(shard)}
     table = aggregate(rows)
     against = against_sft(jobs)
     result = {"over": over, "seeds": seeds, "runs": rows, "table": table, "against_sft": against}

@@ -7,7 +7,9 @@ same config only reuses, and output made by code of an older format is recompute
 
 A *shared* stage (episodes, prepared data, the autoencoder, text-to-flow) writes its output to
 ``<output_dir>/cache/<stage>-<key>/`` instead, so every run whose inputs are the same (the variants
-of an ablation) reuses it; the run's own ``stages/<name>/done.json`` points there.
+of an ablation) reuses it; the run's own ``stages/<name>/done.json`` points there. One process at a time
+makes a shared stage (the lock file ``cache/<stage>-<key>.lock``): another run needing it meanwhile waits, then
+reuses it (``cogrobot ablate --shard``).
 
 A done record also lists the files the stage made (its ``outputs``: each file's size, and the
 XXH3-128 digest of files up to :data:`DIGEST_LIMIT`). A stage is reused only while every one of
@@ -29,6 +31,7 @@ import json
 import os
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,7 +39,7 @@ from cogrobot.assembler import Assembler
 from cogrobot.config import RunConfig
 from cogrobot.config.run import raw_digests
 from cogrobot.data.hashing import hash_files
-from cogrobot.io import write_json
+from cogrobot.io import exclusive, write_json
 from cogrobot.rundir import RunDir, stage_cache
 
 #: Enters every stage key: raise it when what any stage writes changes meaning, so old outputs are redone.
@@ -324,80 +327,87 @@ def run_pipeline(
                 return stage_cache(config.output_dir, stage.name, k) if stage.shared else done.parent
 
             out = ctx.outputs[stage.name] = folder(key)
-            upstream_ran = [a for a in after if a in ran]
-            problems = []  # of the records tried, in order
-            # the run's own record, then (a shared stage) the cache's: another run may have remade the cache since;
-            # under this config's key, then under its raw key (:func:`cogrobot.config.run.raw_digests`)
-            tries = []
-            for k in dict.fromkeys((key, raw_key)) if not (force or upstream_ran) else ():
-                o = folder(k)
-                tries += [(done, k, o), (o / "done.json", k, o)] if stage.shared else [(done, k, o)]
-            for record_file, k, o in tries:
-                recorded = _reusable(record_file, k)
-                if recorded is None:
+            # a shared stage is made by one process at a time: a second run needing the same output (an ablation
+            # shard, another run of the same output_dir) waits, then finds it made and reuses it
+            lock = out.with_name(f"{out.name}.lock")
+            wait = f"[{stage.name}] waiting for another run making it ({lock})"
+            with exclusive(lock, lambda wait=wait: log(wait)) if stage.shared and not plan else nullcontext():
+                upstream_ran = [a for a in after if a in ran]
+                problems = []  # of the records tried, in order
+                # the run's own record, then (a shared stage) the cache's: another run may have remade the cache since;
+                # under this config's key, then under its raw key (:func:`cogrobot.config.run.raw_digests`)
+                tries = []
+                for k in dict.fromkeys((key, raw_key)) if not (force or upstream_ran) else ():
+                    o = folder(k)
+                    tries += [(done, k, o), (o / "done.json", k, o)] if stage.shared else [(done, k, o)]
+                for record_file, k, o in tries:
+                    recorded = _reusable(record_file, k)
+                    if recorded is None:
+                        continue
+                    out = ctx.outputs[stage.name] = o
+                    record = moved_record(recorded, out, None if stage.shared else run.root)
+                    problem = None if out.is_dir() else f"{out} is missing"
+                    problem = problem or output_problem(record, run.root, stage.output_paths(ctx, out))
+                    if problem:
+                        problems.append(problem)
+                        continue
+                    ctx.results[stage.name] = record["result"]
+                    if not plan and (
+                        record_file != done or record is not recorded
+                    ):  # the run's record, where it is now
+                        write_json(done, {**record, "path": os.path.abspath(out)})
+                    log(f"[{stage.name}] reused ({record['seconds']:.1f} s when it ran)")
+                    break
+                if stage.name in ctx.results:
+                    if problems:  # this run's own record failed and the cache's passed: the cache changed after this
+                        # run's later stages read it, so they are recomputed (the stage itself is not)
+                        log(f"[{stage.name}] reused from the cache's record, changed since this run's ({problems[0]}): "
+                            "the stages after it are recomputed")  # fmt: skip
+                        ran.add(stage.name)
+                    ctx.plan[stage.name] = "reused"
                     continue
-                out = ctx.outputs[stage.name] = o
-                record = moved_record(recorded, out, None if stage.shared else run.root)
-                problem = None if out.is_dir() else f"{out} is missing"
-                problem = problem or output_problem(record, run.root, stage.output_paths(ctx, out))
-                if problem:
-                    problems.append(problem)
+                if problems:
+                    log(f"[{stage.name}] not reused: {problems[-1]}")
+                out = ctx.outputs[stage.name] = folder(key)  # a raw-key record tried above may have moved it
+                if plan and planned is not None and stage.shared and f"{stage.name}-{key}" in planned:
+                    log(f"[{stage.name}] reused (made by an earlier run of this job)")
+                    ctx.plan[stage.name], ctx.results[stage.name] = "reused", {}
                     continue
-                ctx.results[stage.name] = record["result"]
-                if not plan and (record_file != done or record is not recorded):  # the run's record, where it is now
-                    write_json(done, {**record, "path": os.path.abspath(out)})
-                log(f"[{stage.name}] reused ({record['seconds']:.1f} s when it ran)")
-                break
-            if stage.name in ctx.results:
-                if problems:  # this run's own record failed and the cache's passed: the cache changed after this
-                    # run's later stages read it, so they are recomputed (the stage itself is not)
-                    log(f"[{stage.name}] reused from the cache's record, changed since this run's ({problems[0]}): "
-                        "the stages after it are recomputed")  # fmt: skip
-                    ran.add(stage.name)
-                ctx.plan[stage.name] = "reused"
-                continue
-            if problems:
-                log(f"[{stage.name}] not reused: {problems[-1]}")
-            out = ctx.outputs[stage.name] = folder(key)  # a raw-key record tried above may have moved it
-            if plan and planned is not None and stage.shared and f"{stage.name}-{key}" in planned:
-                log(f"[{stage.name}] reused (made by an earlier run of this job)")
-                ctx.plan[stage.name], ctx.results[stage.name] = "reused", {}
-                continue
-            ran.add(stage.name)
-            if plan:
-                if planned is not None and stage.shared:
-                    planned.add(f"{stage.name}-{key}")
-                why = (
-                    "forced"
-                    if force
-                    else f"after {', '.join(upstream_ran)}"
-                    if upstream_ran
-                    else "no record of its key"
-                )
-                log(f"[{stage.name}] would run ({why if not problems else 'its outputs changed'})")
-                ctx.plan[stage.name], ctx.results[stage.name] = "run", {}
-                continue
-            log(f"[{stage.name}] running")
-            run.event(stage=stage.name, event="start")
-            out.mkdir(parents=True, exist_ok=True)
-            for stale in (done, out / "done.json"):  # until it finishes again (a kill must not leave the old one)
-                stale.unlink(missing_ok=True)
-            ctx.restart = force or bool(upstream_ran)
-            t0 = time.perf_counter()
-            result = stage.run(ctx, out)
-            seconds = time.perf_counter() - t0
-            ctx.results[stage.name] = result
-            outputs = inventory(stage.output_paths(ctx, out), run.root, skip=(done, out / "done.json"))
-            record = {
-                "key": key,
-                "seconds": seconds,
-                "result": result,
-                "path": os.path.abspath(out),
-                "outputs": outputs,
-            }
-            if stage.shared:
-                write_json(out / "done.json", record)
-            write_json(done, record)
-            run.event(stage=stage.name, event="done", seconds=round(seconds, 3))
-            log(f"[{stage.name}] done in {seconds:.1f} s ({progress.done(stage.name, seconds, result)})")
+                ran.add(stage.name)
+                if plan:
+                    if planned is not None and stage.shared:
+                        planned.add(f"{stage.name}-{key}")
+                    why = (
+                        "forced"
+                        if force
+                        else f"after {', '.join(upstream_ran)}"
+                        if upstream_ran
+                        else "no record of its key"
+                    )
+                    log(f"[{stage.name}] would run ({why if not problems else 'its outputs changed'})")
+                    ctx.plan[stage.name], ctx.results[stage.name] = "run", {}
+                    continue
+                log(f"[{stage.name}] running")
+                run.event(stage=stage.name, event="start")
+                out.mkdir(parents=True, exist_ok=True)
+                for stale in (done, out / "done.json"):  # until it finishes again (a kill must not leave the old one)
+                    stale.unlink(missing_ok=True)
+                ctx.restart = force or bool(upstream_ran)
+                t0 = time.perf_counter()
+                result = stage.run(ctx, out)
+                seconds = time.perf_counter() - t0
+                ctx.results[stage.name] = result
+                outputs = inventory(stage.output_paths(ctx, out), run.root, skip=(done, out / "done.json"))
+                record = {
+                    "key": key,
+                    "seconds": seconds,
+                    "result": result,
+                    "path": os.path.abspath(out),
+                    "outputs": outputs,
+                }
+                if stage.shared:
+                    write_json(out / "done.json", record)
+                write_json(done, record)
+                run.event(stage=stage.name, event="done", seconds=round(seconds, 3))
+                log(f"[{stage.name}] done in {seconds:.1f} s ({progress.done(stage.name, seconds, result)})")
     return ctx
