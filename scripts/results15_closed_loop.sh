@@ -18,7 +18,7 @@
 #   ACT: ...-goal-act-sSEED-ft) with oracle goals, goals from the flow route, goals from the SFT twin; gact-exact:
 #   goal-act with goals from the exact-flow route, text-to-flow and flow-to-video trained on the simulator's exact
 #   flow, runs/results15/exact-t2f/TASK). BASELINE: the table's paired
-#   baseline row label (default DP; it must be among the rows run)
+#   baseline row label (default DP; the table has no paired differences while its row has not run)
 # Policies: runs/results15/policy/TASK-{diffusion-policy,goal-diffusion}-sSEED (SEED default 0); planners: the video
 # ablation's runs/results15/video/TASK/conditioner-{concat,none}/seed0. One torch thread, niced;
 # a row whose eval.json exists is skipped (delete it to rerun). Each row's eval.json is copied to
@@ -75,4 +75,6 @@ for row in dp dp3 dp3-color rdt act act-ft gact-flow gact-exact gact-sft gact-or
   case $row in dp) l=DP;; dp3) l="DP3 (point cloud)";; dp3-color) l="DP3 (point cloud w/ colour)";; rdt) l="RDT-style (multi-view)";; act) l="ACT (temporal ensembling)";; act-ft) l="ACT, continued as long as goal-act";; gact-flow) l="CogRobot with goal-act (flow route)";; gact-exact) l="goal-act, exact-flow route";; gact-sft) l="goal-act, SFT goals";; gact-oracle) l="goal-act, oracle goals";; flow) l="CogRobot (flow route)";; flow-planner) l="CogRobot, policy trained on planner goals";; flow-realft) l="CogRobot, policy trained as long on real goals";; sft-planner) l="SFT goals, policy trained on SFT goals";; flow-goal8) l="CogRobot, goal = predicted frame 8";; flow-replan8) l="CogRobot, replan every 8";; flow-augment) l="CogRobot, policy trained as long on augmented real goals";; flow-planner-flow) l="CogRobot, planner-goal policy that sees the predicted flow";; flow-planner-replan8) l="CogRobot, planner-goal policy, replan every 8";; sft) l="SFT goals";; oracle) l="oracle goals";; esac
   labels+=(--label "$l"); evals+=($O/$row)
 done
-.venv/bin/cogrobot eval-table "${evals[@]}" "${labels[@]}" --baseline "${BASELINE:-DP}" --out $O/table.md
+# the paired table against BASELINE where its row has run (a checkout may hold only some rows), else rates alone
+base=(); printf '%s\n' "${labels[@]}" | grep -qxF -- "${BASELINE:-DP}" && base=(--baseline "${BASELINE:-DP}")
+.venv/bin/cogrobot eval-table "${evals[@]}" "${labels[@]}" "${base[@]}" --out $O/table.md

@@ -12,17 +12,23 @@
 # video: issue 15 item 5, the video ablation's training seeds 1 and 2 on both tasks (seed 0's stages reused).
 # issue17-tal, issue17-tc: only issue 17's rows that no session has run yet (DP3 with colour on two-arm-lift,
 #   rdt-small on both), in two lanes of about equal length, for a checkout whose runs/ and data/ are gone.
+# issue15-*-a and -b: issue 15's remaining work in packages of two lanes (run a and b at once, one per core), each
+#   from a checkout with no runs/ or data/ and each about one session long on two cores: transfer-cube's second
+#   training seed (tc-s1); goal-act's SFT-goal and oracle rows for one TASK (sft-oracle); item 5's video ablation
+#   over 3 seeds for one TASK (video). Rows come out in docs/evals/ to commit.
 # A missing demonstration set is recorded first (the same seeds 0-99, so the same episodes as every earlier row:
 # the simulators are deterministic); two-arm-lift's one set has geometry and the three extra cameras, and
 # data/demos/two-arm-lift-mv is a link to it.
 cd "$(dirname "$0")/.."
 set -e
 P=runs/results15/policy
+wait_for() { until [ -e "$1" ]; do sleep 60; done; }  # a file the lane beside this one makes
 demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
   local cams sim
   case $1 in
     two-arm-lift) cams=agentview,robot0_eye_in_hand,robot1_eye_in_hand; sim=robosuite ;;
     transfer-cube) cams=top,left_wrist,right_wrist; sim=aloha ;;
+    *) echo "$0: TASK '$1' is not two-arm-lift or transfer-cube"; exit 2 ;;
   esac
   [ -f data/demos/$1/episode_0099.hdf5 ] && [ -e data/demos/$1-mv ] && return 0  # a killed recording resumes
   mkdir -p data/demos runs/logs
@@ -30,6 +36,7 @@ demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
     --task $1 --episodes 100 --geometry --extra-cameras $cams --out data/demos/$1 >> runs/logs/demos-$1.log 2>&1
   [ -e data/demos/$1-mv ] || ln -s $1 data/demos/$1-mv
 }
+case $1 in issue15-sft-oracle-*|issue15-video-*) : "${TASK:?$0 $1 needs TASK=two-arm-lift or TASK=transfer-cube}" ;; esac
 case $1 in
   issue17-tal)  # DP3 with colour trained, then rdt-small and its row; DP3 colour's row ends the tc lane
     demos two-arm-lift
@@ -42,10 +49,45 @@ case $1 in
     scripts/results15_closed_loop.sh transfer-cube 10 10 rdt
     until [ -f $P/two-arm-lift-dp3-color-s0/train/policy/summary.json ]; do sleep 60; done
     scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3-color ;;
+  issue15-tc-s1-a)  # with issue15-tc-s1-b beside it: transfer-cube's second training seed (ACT, CogRobot) from
+    # nothing: the demos, the seed-0 flow planner (as seed 0's CogRobot row), then the CogRobot row
+    demos transfer-cube
+    OVER=conditioner=concat scripts/results15_video.sh transfer-cube 1
+    wait_for $P/transfer-cube-goal-act-s1-ft/train/policy/summary.json
+    wait_for runs/results15/closed-loop/transfer-cube-10x10-s1/act/eval.json
+    SEED=1 BASELINE="ACT (temporal ensembling)" scripts/results15_closed_loop.sh transfer-cube 10 10 act gact-flow ;;
+  issue15-tc-s1-b)  # ACT seed 1, goal-act fine-tuned from it, the ACT row
+    wait_for data/demos/transfer-cube-mv
+    STEPS=4500 EXTRA="--set train.export=last --set train.patience=20" scripts/results15_policy.sh act transfer-cube 1
+    STEPS=2000 TAG=-ft INIT=$P/transfer-cube-act-s1/train/policy/model EXTRA="--set train.export=last" \
+      scripts/results15_policy.sh goal-act transfer-cube 1
+    SEED=1 BASELINE="ACT (temporal ensembling)" scripts/results15_closed_loop.sh transfer-cube 10 10 act ;;
+  issue15-sft-oracle-a)  # TASK=...; with issue15-sft-oracle-b beside it: goal-act's SFT-goal row (the SFT twin
+    # planner, seed 0) and, from lane b, its oracle row; the seed-0 goal-act recipe of docs/results.md
+    demos $TASK
+    OVER=conditioner=none scripts/results15_video.sh $TASK 1
+    wait_for $P/$TASK-goal-act-s0-ft/train/policy/summary.json
+    scripts/results15_closed_loop.sh $TASK 10 10 gact-sft ;;
+  issue15-sft-oracle-b)  # ACT seed 0 (4500 steps, last weights), goal-act fine-tuned from it, the oracle row
+    wait_for data/demos/$TASK-mv
+    STEPS=4500 EXTRA="--set train.export=last" scripts/results15_policy.sh act $TASK 0
+    STEPS=2000 TAG=-ft INIT=$P/$TASK-act-s0/train/policy/model EXTRA="--set train.export=last" \
+      scripts/results15_policy.sh goal-act $TASK 0
+    scripts/results15_closed_loop.sh $TASK 10 10 gact-oracle ;;
+  issue15-video-a|issue15-video-b)  # TASK=...; both lanes at once: item 5's video ablation, 3 seeds, as two
+    # ablate shards on one --out (a stage both need is made once); the lane that finishes second writes the table
+    i=0; [ $1 = issue15-video-b ] && i=1
+    if [ $i = 0 ]; then demos $TASK; else wait_for data/demos/$TASK-mv; fi
+    scripts/results15_video.sh $TASK 3 --shard $i/2
+    touch runs/results15/video/$TASK-shard$i.done
+    [ -f runs/results15/video/$TASK-shard$((1 - i)).done ] || exit 0
+    scripts/results15_video.sh $TASK 3
+    for f in md json; do cp runs/results15/video/ablation.$f runs/results15/video/ablation-$TASK-3seeds.$f; done ;;
   video)  # each ablation writes runs/results15/video/ablation.{md,json}: kept per task
     for t in two-arm-lift transfer-cube; do
       scripts/results15_video.sh $t 3
       for f in md json; do cp runs/results15/video/ablation.$f runs/results15/video/ablation-$t-3seeds.$f; done
     done ;;
-  *) echo "usage: $0 issue15 | issue17 | issue17-tal | issue17-tc | video"; exit 2 ;;
+  *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue15 | issue17 | issue17-tal | issue17-tc | issue15-tc-s1-a|b |"\
+       "issue15-sft-oracle-a|b | issue15-video-a|b | video"; exit 2 ;;
 esac
