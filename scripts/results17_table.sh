@@ -23,4 +23,5 @@ for t in transfer-cube two-arm-lift; do
   add $O/$act "ACT"; add $O/dp "DP"; add $O/gact-flow "CogRobot (goal-act, flow route)"
 done
 [ ${#evals[@]} -gt 0 ] || { echo "$0: no 10 x 10 rows yet under runs/results15/closed-loop"; exit 2; }
-.venv/bin/cogrobot eval-table "${evals[@]}" "${labels[@]}" --baseline DP --out "$out"
+base=(); printf '%s\n' "${labels[@]}" | grep -qxF DP && base=(--baseline DP)  # paired to DP where its row is here
+.venv/bin/cogrobot eval-table "${evals[@]}" "${labels[@]}" "${base[@]}" --out "$out"
