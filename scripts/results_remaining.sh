@@ -12,6 +12,8 @@
 # video: issue 15 item 5, the video ablation's training seeds 1 and 2 on both tasks (seed 0's stages reused).
 # issue17-tal, issue17-tc: only issue 17's rows that no session has run yet (DP3 with colour on two-arm-lift,
 #   rdt-small on both), in two lanes of about equal length, for a checkout whose runs/ and data/ are gone.
+#   rdt-small trains RDT_STEPS (default 4000: at about 1.3 s a step beside another job, what fits one session
+#   with its rows; constant learning rate after warm-up, so a budget can be extended by --resume).
 # issue15-*-a and -b: issue 15's remaining work in packages of two lanes (run a and b at once, one per core), each
 #   from a checkout with no runs/ or data/ and each about one session long on two cores: transfer-cube's second
 #   training seed (tc-s1); goal-act's SFT-goal and oracle rows for one TASK (sft-oracle); item 5's video ablation
@@ -38,17 +40,16 @@ demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
 }
 case $1 in issue15-sft-oracle-*|issue15-video-*) : "${TASK:?$0 $1 needs TASK=two-arm-lift or TASK=transfer-cube}" ;; esac
 case $1 in
-  issue17-tal)  # DP3 with colour trained, then rdt-small and its row; DP3 colour's row ends the tc lane
+  issue17-tal)  # DP3 with colour and its row, then rdt-small and its row
     demos two-arm-lift
     STEPS=6000 scripts/results15_policy.sh dp3-color two-arm-lift 0
-    STEPS=6000 scripts/results15_policy.sh rdt-small two-arm-lift 0
+    scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3-color
+    STEPS=${RDT_STEPS:-4000} scripts/results15_policy.sh rdt-small two-arm-lift 0
     scripts/results15_closed_loop.sh two-arm-lift 10 10 rdt ;;
-  issue17-tc)  # run beside issue17-tal (the two lanes take about as long): its last row waits for that lane's DP3
+  issue17-tc)  # beside issue17-tal: rdt-small and its row
     demos transfer-cube
-    STEPS=6000 scripts/results15_policy.sh rdt-small transfer-cube 0
-    scripts/results15_closed_loop.sh transfer-cube 10 10 rdt
-    until [ -f $P/two-arm-lift-dp3-color-s0/train/policy/summary.json ]; do sleep 60; done
-    scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3-color ;;
+    STEPS=${RDT_STEPS:-4000} scripts/results15_policy.sh rdt-small transfer-cube 0
+    scripts/results15_closed_loop.sh transfer-cube 10 10 rdt ;;
   issue15-tc-s1-a)  # with issue15-tc-s1-b beside it: transfer-cube's second training seed (ACT, CogRobot) from
     # nothing: the demos, the seed-0 flow planner (as seed 0's CogRobot row), then the CogRobot row
     demos transfer-cube
