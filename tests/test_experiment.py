@@ -136,7 +136,7 @@ def test_an_ablation_shared_by_shards_then_tabled_reuses_every_run(tmp_path, tin
     for shard in ("0/2", "1/2"):
         r = CliRunner().invoke(main, [*common, "--shard", shard], catch_exceptions=False)
         assert r.exit_code == 0, r.output
-        assert f"shard {shard}: 1 runs done" in r.output and not (out / "ablation.md").exists(), r.output
+        assert f"shard {shard}: 1 of the runs done" in r.output and not (out / "ablation.md").exists(), r.output
         made += [line.split(" -> ")[1] for line in r.output.splitlines() if line.startswith("== ")]
     assert made == [str(out / "synthetic/conditioner-none/seed0"), str(out / "synthetic/conditioner-concat/seed0")]
     r = CliRunner().invoke(main, common, catch_exceptions=False)

@@ -95,7 +95,7 @@ def ablate(configs, over, seeds, sets, out, plan, shard):
         return
     if part is not None:
         click.echo(
-            f"shard {shard}: {len(result['runs'])} runs done; when every shard has finished, the same command "
+            f"shard {shard}: {len(result['runs'])} of the runs done; when every shard has finished, the same command "
             "without --shard writes the table (reusing every run)"
         )
         return
