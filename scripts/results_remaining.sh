@@ -79,11 +79,12 @@ case $1 in
     # ablate shards on one --out (a stage both need is made once); the lane that finishes second writes the table
     i=0; [ $1 = issue15-video-b ] && i=1
     if [ $i = 0 ]; then demos $TASK; else wait_for data/demos/$TASK-mv; fi
-    scripts/results15_video.sh $TASK 3 --shard $i/2
+    LOG_SUFFIX=-shard$i scripts/results15_video.sh $TASK 3 --shard $i/2
     touch runs/results15/video/$TASK-shard$i.done
     [ -f runs/results15/video/$TASK-shard$((1 - i)).done ] || exit 0
     scripts/results15_video.sh $TASK 3
-    for f in md json; do cp runs/results15/video/ablation.$f runs/results15/video/ablation-$TASK-3seeds.$f; done ;;
+    mkdir -p docs/evals/video  # the table to commit (runs/ does not outlive a checkout)
+    for f in md json; do cp runs/results15/video/ablation.$f docs/evals/video/ablation-$TASK-3seeds.$f; done ;;
   video)  # each ablation writes runs/results15/video/ablation.{md,json}: kept per task
     for t in two-arm-lift transfer-cube; do
       scripts/results15_video.sh $t 3
