@@ -1,15 +1,9 @@
 #!/bin/bash
-# What is still to run for issues 15 and 17 after session 14, in lanes of one torch thread each; every step
-# resumes (trainings from their newest checkpoint) or is skipped when done (a row with its eval.json), so a
-# killed lane is restarted by the same command. Start two lanes at a time on a 2-core machine:
-#   scripts/results_remaining.sh issue15 &   scripts/results_remaining.sh issue17 &   then   ... video
-# issue15: two-arm-lift's second training seed rows (DP, ACT, CogRobot with goal-act), transfer-cube's second
-#   seed of the goal-act recipe (ACT 4500 steps, last weights; goal-act fine-tuned 2000 steps from it) and its
-#   rows (ACT, CogRobot; no DP: seed 0's DP is 0/100), then goal-act's SFT and oracle rows at 10 x 10 on both.
-# issue17: DP3 on two-arm-lift and DP3 with colour on both tasks (6000 steps each), rdt-small on both tasks'
-#   multi-view demos (data/demos/TASK-mv, 6000 steps), each row right after its training; then the table
-#   (scripts/results17_table.sh).
-# video: issue 15 item 5, the video ablation's training seeds 1 and 2 on both tasks (seed 0's stages reused).
+# What is still to run for issues 15 and 17, in lanes of one torch thread each, each lane starting from a checkout
+# with no runs/ or data/ (only what git holds outlives a checkout here; rows come out in docs/evals/ to commit).
+# Every step resumes (trainings from their newest checkpoint) or is skipped when done (a row with its eval.json),
+# so a killed lane is restarted by the same command. Run the two lanes of a pair at once on a 2-core machine:
+#   scripts/results_remaining.sh issue15-tc-s1-a &   scripts/results_remaining.sh issue15-tc-s1-b &
 # issue17-tal, issue17-tc: only issue 17's rows that no session has run yet (DP3 with colour on two-arm-lift,
 #   rdt-small on both), in two lanes of about equal length, for a checkout whose runs/ and data/ are gone.
 #   rdt-small trains RDT_STEPS (default 4000: at about 1.3 s a step beside another job, what fits one session
@@ -85,11 +79,6 @@ case $1 in
     scripts/results15_video.sh $TASK 3
     mkdir -p docs/evals/video  # the table to commit (runs/ does not outlive a checkout)
     for f in md json; do cp runs/results15/video/ablation.$f docs/evals/video/ablation-$TASK-3seeds.$f; done ;;
-  video)  # each ablation writes runs/results15/video/ablation.{md,json}: kept per task
-    for t in two-arm-lift transfer-cube; do
-      scripts/results15_video.sh $t 3
-      for f in md json; do cp runs/results15/video/ablation.$f runs/results15/video/ablation-$t-3seeds.$f; done
-    done ;;
-  *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue15 | issue17 | issue17-tal | issue17-tc | issue15-tc-s1-a|b |"\
-       "issue15-sft-oracle-a|b | issue15-video-a|b | video"; exit 2 ;;
+  *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue17-tal|issue17-tc | issue15-tc-s1-a|b |"\
+       "issue15-sft-oracle-a|b | issue15-video-a|b"; exit 2 ;;
 esac
