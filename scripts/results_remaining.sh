@@ -34,10 +34,12 @@ demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
 }
 case $1 in issue15-sft-oracle-*|issue15-video-*) : "${TASK:?$0 $1 needs TASK=two-arm-lift or TASK=transfer-cube}" ;; esac
 case $1 in
-  issue17-tal)  # DP3 with colour and its row, then rdt-small and its row
+  issue17-tal)  # DP3 with colour and its row (unless its row is committed in docs/evals), then rdt-small and its row
     demos two-arm-lift
-    STEPS=6000 scripts/results15_policy.sh dp3-color two-arm-lift 0
-    scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3-color
+    if [ ! -f docs/evals/two-arm-lift-10x10/dp3-color.json ]; then
+      STEPS=6000 scripts/results15_policy.sh dp3-color two-arm-lift 0
+      scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3-color
+    fi
     STEPS=${RDT_STEPS:-4000} scripts/results15_policy.sh rdt-small two-arm-lift 0
     scripts/results15_closed_loop.sh two-arm-lift 10 10 rdt ;;
   issue17-tc)  # beside issue17-tal: rdt-small and its row
