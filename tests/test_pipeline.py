@@ -103,6 +103,53 @@ def test_two_runs_at_once_make_a_shared_stage_once(tmp_path):
     assert calls == ["data"] and any(m.startswith("[data] reused") for m in second_log), second_log
 
 
+def test_a_shared_stage_made_by_another_run_from_this_runs_upstream_is_reused(tmp_path):
+    """Run a makes the shared `data`; before it reaches the shared `prep` after it, run b (another process: here a
+    thread) reuses that data and makes prep. Run a then reuses b's prep (made from the data a just made) instead of
+    making it a second time over the files b's later stages read; a prep older than a's data is still redone."""
+    import threading
+    import time
+
+    calls, b_done = [], threading.Event()
+
+    def body(name, pause=0.0):
+        def run(ctx, out):
+            calls.append(name)
+            time.sleep(pause)  # its record is written after the data's, on a coarse file clock too
+            (out / "artifact.txt").write_text(name)
+            return {}
+
+        return run
+
+    def stages():
+        return [
+            Stage("data", body("data"), reads=("seed",), shared=True),
+            Stage("prep", body("prep", 0.05), reads=("seed",), shared=True, after=("data",)),
+        ]
+
+    def a_log(message):  # run a stops between its two stages until run b has finished
+        if message.startswith("stage 2/2: prep"):
+            assert b_done.wait(20)
+
+    def b():
+        run_pipeline(cfg(tmp_path), tmp_path / "b", registry=get_registry(), stages=stages(), log=lambda m: None)
+        b_done.set()
+
+    def a_log_starting_b(message):
+        if message.startswith("[data] done"):
+            threading.Thread(target=b).start()
+        a_log(message)
+
+    ctx = run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=stages(), log=a_log_starting_b)
+    assert calls == ["data", "prep"], calls
+    assert ctx.plan["prep"] == "reused"
+    # the data made again (its output changed): the prep made from the old data is redone
+    (ctx.outputs["data"] / "artifact.txt").write_text("changed")
+    time.sleep(0.05)
+    run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=stages(), log=lambda m: None)
+    assert calls == ["data", "prep", "data", "prep"], calls
+
+
 def test_killed_stage_resumes_from_last_completed(tmp_path):
     calls = []
     with pytest.raises(RuntimeError, match="train died"):

@@ -309,6 +309,7 @@ def run_pipeline(
         keys: dict[str, str] = {}
         raw_keys: dict[str, str] = {}
         ran: set[str] = set()  # stages run (not reused) this time: the stages after them run too
+        made: dict[str, int] = {}  # shared stages made this time -> their cache record's mtime (ns)
         previous = ""
         enabled = [stage for stage in stages if stage.enabled(assembler)]
         progress = Progress(enabled, assembler, log)
@@ -340,6 +341,13 @@ def run_pipeline(
                 for k in dict.fromkeys((key, raw_key)) if not (force or upstream_ran) else ():
                     o = folder(k)
                     tries += [(done, k, o), (o / "done.json", k, o)] if stage.shared else [(done, k, o)]
+                if not force and upstream_ran and stage.shared and all(a in made for a in upstream_ran):
+                    # the upstream this run made is shared: another run (an ablation shard) that reused it may have
+                    # made this stage from it since; its cache record, written after the upstream's, is reused
+                    record_file = folder(key) / "done.json"
+                    mtime = record_file.stat().st_mtime_ns if record_file.is_file() else 0
+                    if mtime > max(made[a] for a in upstream_ran):
+                        tries = [(record_file, key, folder(key))]
                 for record_file, k, o in tries:
                     recorded = _reusable(record_file, k)
                     if recorded is None:
@@ -407,6 +415,7 @@ def run_pipeline(
                 }
                 if stage.shared:
                     write_json(out / "done.json", record)
+                    made[stage.name] = (out / "done.json").stat().st_mtime_ns
                 write_json(done, record)
                 run.event(stage=stage.name, event="done", seconds=round(seconds, 3))
                 log(f"[{stage.name}] done in {seconds:.1f} s ({progress.done(stage.name, seconds, result)})")
