@@ -6,15 +6,16 @@
 #   scripts/results_remaining.sh issue15-tc-s1-a &   scripts/results_remaining.sh issue15-tc-s1-b &
 # issue17-tal, issue17-tc: only issue 17's rows that no session has run yet (DP3 with colour on two-arm-lift,
 #   rdt-small on both), in two lanes of about equal length, for a checkout whose runs/ and data/ are gone.
-#   rdt-small trains RDT_STEPS (default 4000: at about 1.3 s a step beside another job, what fits one session
-#   with its rows; constant learning rate after warm-up, so a budget can be extended by --resume).
+#   rdt-small trains RDT_STEPS (default 3000: at about 1.45 s a step beside another job, 75 min, what leaves a session
+#   time for its rows; constant learning rate after warm-up, so a budget can be extended by --resume).
 # issue15-*-a and -b: issue 15's remaining work in packages of two lanes (run a and b at once, one per core), each
 #   from a checkout with no runs/ or data/ and each about one session long on two cores: transfer-cube's second
 #   training seed (tc-s1); goal-act's SFT-goal and oracle rows for one TASK (sft-oracle); item 5's video ablation
 #   over 3 seeds for one TASK (video). Rows come out in docs/evals/ to commit.
 # A missing demonstration set is recorded first (the same seeds 0-99, so the same episodes as every earlier row:
 # the simulators are deterministic); two-arm-lift's one set has geometry and the three extra cameras, and
-# data/demos/two-arm-lift-mv is a link to it.
+# data/demos/two-arm-lift-mv is a link to it. A recorded set is checked bitwise against its committed digest
+# (docs/evals/demos/TASK.sha256, scripts/demos_digest.py).
 cd "$(dirname "$0")/.."
 set -e
 P=runs/results15/policy
@@ -31,6 +32,12 @@ demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
   MUJOCO_GL=egl OMP_NUM_THREADS=1 /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 sim demos --sim $sim \
     --task $1 --episodes 100 --geometry --extra-cameras $cams --out data/demos/$1 >> runs/logs/demos-$1.log 2>&1
   [ -e data/demos/$1-mv ] || ln -s $1 data/demos/$1-mv
+  # the same episodes as every earlier row? checked against the committed digest (written where there is none)
+  local digest=docs/evals/demos/$1.sha256
+  if [ -f $digest ]; then
+    .venv/bin/python scripts/demos_digest.py data/demos/$1 --check $digest >> runs/logs/demos-$1.log 2>&1 \
+      || echo "$0: data/demos/$1 differs from $digest (see runs/logs/demos-$1.log): rows from it are not on the same episodes"
+  else mkdir -p docs/evals/demos && .venv/bin/python scripts/demos_digest.py data/demos/$1 --out $digest; fi
 }
 case $1 in issue15-sft-oracle-*|issue15-video-*) : "${TASK:?$0 $1 needs TASK=two-arm-lift or TASK=transfer-cube}" ;; esac
 case $1 in
@@ -40,11 +47,11 @@ case $1 in
       STEPS=6000 scripts/results15_policy.sh dp3-color two-arm-lift 0
       scripts/results15_closed_loop.sh two-arm-lift 10 10 dp3-color
     fi
-    STEPS=${RDT_STEPS:-4000} scripts/results15_policy.sh rdt-small two-arm-lift 0
+    STEPS=${RDT_STEPS:-3000} scripts/results15_policy.sh rdt-small two-arm-lift 0
     scripts/results15_closed_loop.sh two-arm-lift 10 10 rdt ;;
   issue17-tc)  # beside issue17-tal: rdt-small and its row
     demos transfer-cube
-    STEPS=${RDT_STEPS:-4000} scripts/results15_policy.sh rdt-small transfer-cube 0
+    STEPS=${RDT_STEPS:-3000} scripts/results15_policy.sh rdt-small transfer-cube 0
     scripts/results15_closed_loop.sh transfer-cube 10 10 rdt ;;
   issue15-tc-s1-a)  # with issue15-tc-s1-b beside it: transfer-cube's second training seed (ACT, CogRobot) from
     # nothing: the demos, the seed-0 flow planner (as seed 0's CogRobot row), then the CogRobot row
