@@ -335,6 +335,23 @@ def bf16_autocast() -> bool:
     return value == "bf16" or (value == "auto" and native_bf16())
 
 
+@contextlib.contextmanager
+def cpu_precision(value: str):
+    """Run the block with ``COGROBOT_PRECISION`` set to ``value`` (:data:`PRECISIONS`), then put back what was
+    set: a training whose config says ``train.precision: fp32`` keeps the DiT in float32 on a native-bf16 CPU."""
+    if value not in PRECISIONS:
+        raise ValueError(f"precision {value!r}: expected one of {', '.join(PRECISIONS)}")
+    saved = os.environ.get(PRECISION_ENV)
+    os.environ[PRECISION_ENV] = value
+    try:
+        yield value
+    finally:
+        if saved is None:
+            os.environ.pop(PRECISION_ENV, None)
+        else:
+            os.environ[PRECISION_ENV] = saved
+
+
 def settings() -> dict[str, Any]:
     """The thread policy in force: threads, where the count came from, the load seen, OpenMP variables."""
     threads = _state["threads"]

@@ -48,7 +48,11 @@ class TrainConfig(BaseModel):
     )
     precision: Literal["auto", "bf16", "fp32"] = Field(
         "auto",
-        description=("auto: bf16 autocast on GPU, fp32 on CPU; bf16 forces autocast (CUDA only); fp32 turns it off."),
+        description=(
+            "auto: bf16 autocast on GPU; on a CPU the DiT's core runs under bf16 autocast only where the CPU has "
+            "native bf16 (AVX512-BF16, AMX; COGROBOT_PRECISION), the rest fp32; bf16 forces autocast (CUDA only); "
+            "fp32 turns both off."
+        ),
     )
     log_every: int = Field(10, ge=1, description="Write a JSONL/TensorBoard record every N steps.")
     checkpoint_every: int = Field(500, ge=1, description="Write a resumable checkpoint every N steps (and at the end).")

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cogrobot import runtime
 from cogrobot.config.train import TrainConfig
 from cogrobot.core.errors import ConfigError, DataError
 from cogrobot.io import staged_dir, write_json
@@ -257,6 +258,12 @@ class Trainer:
 
     # ------------------------------------------------------------------ main loop
     def fit(self) -> dict[str, Any]:
+        # fp32 also keeps the DiT's CPU bf16 autocast off (cogrobot.runtime.bf16_autocast: on where the CPU has
+        # native bf16); auto leaves that decision to the runtime (COGROBOT_PRECISION)
+        with runtime.cpu_precision("fp32") if self.config.precision == "fp32" else contextlib.nullcontext():
+            return self._fit()
+
+    def _fit(self) -> dict[str, Any]:
         cfg, task = self.config, self.task
         if self.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
