@@ -144,6 +144,13 @@ def inputs(b: int = 3, tokens: bool = False, seed: int = 1):
     return x, t, text, mask, tok
 
 
+@pytest.fixture(autouse=True)
+def float32(monkeypatch):
+    """The comparisons with the old module are float32's: on a CPU with native bf16 the DiT's core would run
+    under bf16 autocast (cogrobot.runtime.bf16_autocast); the bf16 test below sets the variable itself."""
+    monkeypatch.setenv(runtime.PRECISION_ENV, "fp32")
+
+
 @pytest.fixture
 def compile_mode(monkeypatch):
     def set_mode(mode):
