@@ -311,18 +311,22 @@ def compile_failure() -> str | None:
 
 
 @contextlib.contextmanager
-def compiling(mode: str):
-    """Run the block under compile mode ``mode`` (:data:`COMPILE_MODES`), then put back what was set."""
-    value = compile_mode(mode)
-    saved = os.environ.get(COMPILE_ENV)
-    os.environ[COMPILE_ENV] = value
+def _environment(name: str, value: str):
+    """Run the block with the environment variable ``name`` set to ``value``, then put back what was set."""
+    saved = os.environ.get(name)
+    os.environ[name] = value
     try:
         yield value
     finally:
         if saved is None:
-            os.environ.pop(COMPILE_ENV, None)
+            os.environ.pop(name, None)
         else:
-            os.environ[COMPILE_ENV] = saved
+            os.environ[name] = saved
+
+
+def compiling(mode: str):
+    """Run the block under compile mode ``mode`` (:data:`COMPILE_MODES`), then put back what was set."""
+    return _environment(COMPILE_ENV, compile_mode(mode))
 
 
 def bf16_autocast() -> bool:
@@ -335,21 +339,12 @@ def bf16_autocast() -> bool:
     return value == "bf16" or (value == "auto" and native_bf16())
 
 
-@contextlib.contextmanager
 def cpu_precision(value: str):
     """Run the block with ``COGROBOT_PRECISION`` set to ``value`` (:data:`PRECISIONS`), then put back what was
     set: a training whose config says ``train.precision: fp32`` keeps the DiT in float32 on a native-bf16 CPU."""
     if value not in PRECISIONS:
         raise ValueError(f"precision {value!r}: expected one of {', '.join(PRECISIONS)}")
-    saved = os.environ.get(PRECISION_ENV)
-    os.environ[PRECISION_ENV] = value
-    try:
-        yield value
-    finally:
-        if saved is None:
-            os.environ.pop(PRECISION_ENV, None)
-        else:
-            os.environ[PRECISION_ENV] = saved
+    return _environment(PRECISION_ENV, value)
 
 
 def settings() -> dict[str, Any]:
