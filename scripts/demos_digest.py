@@ -44,6 +44,9 @@ def main() -> int:
         return 2
     lines = [f"{p.name} {episode_digest(p)}" for p in episodes]
     if args.check:
+        if not args.check.is_file():
+            print(f"--check {args.check}: no such digest file (write one with --out)", file=sys.stderr)
+            return 2
         want = args.check.read_text().splitlines()
         for got, expected in zip(lines, want):
             if got != expected:

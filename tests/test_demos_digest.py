@@ -51,6 +51,12 @@ def test_the_same_episodes_pass_and_a_changed_one_is_named(tmp_path):
     assert short.returncode == 1
 
 
-def test_an_empty_folder_is_an_error(tmp_path):
+def test_an_empty_folder_or_a_missing_digest_is_a_one_line_error(tmp_path):
     out = _digest(tmp_path)
     assert out.returncode == 2 and "no episode_" in out.stderr
+    _episode(tmp_path / "episode_0000.hdf5", 0)
+    missing = _digest(tmp_path, "--check", tmp_path / "none.sha256")
+    assert (
+        missing.returncode == 2
+        and missing.stderr.strip() == f"--check {tmp_path / 'none.sha256'}: no such digest file (write one with --out)"
+    )

@@ -20,6 +20,7 @@ import torch
 from safetensors.torch import load_file
 from torch import nn
 
+from cogrobot import runtime
 from cogrobot.config.train import TrainConfig
 from cogrobot.core.errors import ConfigError
 from cogrobot.train.data import IndexedLoaderFactory, ShardedBatchSampler
@@ -346,6 +347,25 @@ def test_torchrun_two_processes_match_one_process(tmp_path):
     assert sorted(p.name for p in two.iterdir() if p.name.startswith(".")) == []
 
 
+@pytest.mark.parametrize(("precision", "expected"), [("fp32", False), ("auto", True)])
+def test_fp32_training_keeps_the_cpu_bf16_autocast_off(tmp_path, monkeypatch, precision, expected):
+    """``train.precision: fp32`` holds for the DiT's CPU autocast too (on where the CPU has native bf16, here
+    forced by COGROBOT_PRECISION=bf16); ``auto`` leaves it to the runtime; the variable is put back after."""
+    monkeypatch.setenv(runtime.PRECISION_ENV, "bf16")
+    seen = []
+    task = toy_task()
+    inner = task.loss
+
+    def loss(batch):
+        seen.append(runtime.bf16_autocast())
+        return inner(batch)
+
+    task = TrainTask(task.name, task.model, loss, task.loader, task.batch_size)
+    Trainer(task, toy_config(steps=3, precision=precision), tmp_path / "run", log=lambda m: None).fit()
+    assert seen and set(seen) == {expected}
+    assert os.environ[runtime.PRECISION_ENV] == "bf16"
+
+
 def _main(argv: list[str]) -> None:
     import argparse
 
@@ -362,24 +382,3 @@ def _main(argv: list[str]) -> None:
 
 if __name__ == "__main__":
     _main(sys.argv[1:])
-
-
-@pytest.mark.parametrize(("precision", "expected"), [("fp32", False), ("auto", True)])
-def test_fp32_training_keeps_the_cpu_bf16_autocast_off(tmp_path, monkeypatch, precision, expected):
-    """``train.precision: fp32`` holds for the DiT's CPU autocast too (on where the CPU has native bf16, here
-    forced by COGROBOT_PRECISION=bf16); ``auto`` leaves it to the runtime; the variable is put back after."""
-    from cogrobot import runtime
-
-    monkeypatch.setenv(runtime.PRECISION_ENV, "bf16")
-    seen = []
-    task = toy_task()
-    inner = task.loss
-
-    def loss(batch):
-        seen.append(runtime.bf16_autocast())
-        return inner(batch)
-
-    task = TrainTask(task.name, task.model, loss, task.loader, task.batch_size)
-    Trainer(task, toy_config(steps=3, precision=precision), tmp_path / "run", log=lambda m: None).fit()
-    assert seen and set(seen) == {expected}
-    assert os.environ[runtime.PRECISION_ENV] == "bf16"
