@@ -6,6 +6,7 @@ Layout (nothing else in cogrobot spells these names)::
     <run>/run.json               cogrobot version and config digest (a directory holds one config)
     <run>/environment.json       what produced it: versions, machine, git commit
     <run>/log.jsonl              stage events
+    <run>/run.lock               held by the process running the run (another one waits for it)
     <run>/stages/<stage>/        a stage's output, and its done.json (key, result, seconds, outputs)
     <run>/train/<task>/          one training (autoencoder, text-to-flow, flow-to-video, sft, policy),
                                  a :class:`TrainDir`:
@@ -142,6 +143,10 @@ class RunDir:
     @property
     def log_file(self) -> Path:
         return self.root / "log.jsonl"
+
+    @property
+    def lock_file(self) -> Path:
+        return self.root / "run.lock"
 
     @property
     def metrics_file(self) -> Path:

@@ -92,7 +92,7 @@ def test_two_runs_at_once_make_a_shared_stage_once(tmp_path):
     second = threading.Thread(target=run, args=(tmp_path / "b", second_log.append, "conditioner.type=none"))
     second.start()
     for _ in range(200):  # the second run says it waits, and does not make the stage itself
-        if any("[data] waiting for another run making it" in m for m in second_log):
+        if any("[data] waiting for another run making it or checking it" in m for m in second_log):
             break
         second.join(0.05)
     assert any("waiting for another run" in m for m in second_log) and calls == ["data"], second_log
@@ -101,6 +101,57 @@ def test_two_runs_at_once_make_a_shared_stage_once(tmp_path):
     second.join(20)
     assert not errors, errors
     assert calls == ["data"] and any(m.startswith("[data] reused") for m in second_log), second_log
+
+
+def test_a_second_process_running_the_same_run_waits_for_the_first_then_reuses_its_stages(tmp_path):
+    """An unsharded `ablate` started while a shard still runs one of its runs (here a second thread on the same run
+    folder, with its own lock handle as another process has): it waits for the whole run, not only for the shared
+    stage, so it never makes the run's own stages over the files the first is writing; then it reuses them."""
+    import threading
+
+    calls, second_log, errors = [], [], []
+    training, release = threading.Event(), threading.Event()
+
+    def train(ctx, out):  # the run's own (unshared) stage
+        calls.append("train")
+        training.set()
+        assert release.wait(20)
+        (out / "artifact.txt").write_text("train")
+        return {}
+
+    def run(log):
+        stages = [Stage("data", lambda c, o: {}, reads=("seed",), shared=True), Stage("train", train, reads=())]
+        try:
+            run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=stages, log=log)
+        except Exception as exc:  # noqa: BLE001 - reported by the assertion below
+            errors.append(exc)
+
+    first = threading.Thread(target=run, args=(lambda m: None,))
+    first.start()
+    assert training.wait(20)
+    second = threading.Thread(target=run, args=(second_log.append,))
+    second.start()
+    for _ in range(200):
+        if any(m.startswith("waiting for another process running") for m in second_log):
+            break
+        second.join(0.05)
+    assert [m for m in second_log if "waiting" in m] == [f"waiting for another process running {tmp_path / 'a'}"]
+    assert calls == ["train"], calls  # the second has not started the stage the first is making
+    release.set()
+    first.join(20)
+    second.join(20)
+    assert not errors, errors
+    assert calls == ["train"] and any(m.startswith("[train] reused") for m in second_log), second_log
+
+
+def test_a_run_folder_of_another_config_is_refused_before_anything_is_written(tmp_path):
+    run_pipeline(cfg(tmp_path), tmp_path / "a", registry=get_registry(), stages=make_stages([]), log=lambda m: None)
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    with pytest.raises(Exception, match="holds a run of a different config"):
+        run_pipeline(
+            cfg(tmp_path, "seed=9"), tmp_path / "a", registry=get_registry(), stages=make_stages([]), log=lambda m: None
+        )
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
 
 
 def test_a_shared_stage_made_by_another_run_from_this_runs_upstream_is_reused(tmp_path):

@@ -31,7 +31,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from contextlib import nullcontext
+from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -298,12 +298,14 @@ def run_pipeline(
     in ``ctx.plan`` (stage name -> ``"reused"`` or ``"run"``). ``planned``: the shared stages (``name-key``) earlier
     plans of the same job (an ablation's runs) would make: here they count as reused; this plan adds its own.
     """
-    with Assembler(config, registry) as assembler:
+    with Assembler(config, registry) as assembler, ExitStack() as held:
         config = assembler.config
         run = RunDir(run_dir if run_dir else Path(config.output_dir) / config.name)
-        if plan:
-            run.check(config, force)
-        else:
+        run.check(config, force)  # before anything is written
+        if not plan:
+            # one process runs a run at a time: another one (an unsharded `ablate` started while a shard still runs
+            # this run) waits until it ends, then finds its stages done and reuses them
+            held.enter_context(exclusive(run.lock_file, lambda: log(f"waiting for another process running {run.root}")))
             run.open(config, force)
         ctx = RunContext(assembler, run, log)
         keys: dict[str, str] = {}
@@ -331,7 +333,7 @@ def run_pipeline(
             # a shared stage is made by one process at a time: a second run needing the same output (an ablation
             # shard, another run of the same output_dir) waits, then finds it made and reuses it
             lock = out.with_name(f"{out.name}.lock")
-            wait = f"[{stage.name}] waiting for another run making it ({lock})"
+            wait = f"[{stage.name}] waiting for another run making it or checking it ({lock})"
             with exclusive(lock, lambda wait=wait: log(wait)) if stage.shared and not plan else nullcontext():
                 upstream_ran = [a for a in after if a in ran]
                 problems = []  # of the records tried, in order
