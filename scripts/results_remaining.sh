@@ -10,8 +10,9 @@
 #   time for its rows; constant learning rate after warm-up, so a budget can be extended by --resume).
 # issue15-*-a and -b: issue 15's remaining work in packages of two lanes (run a and b at once, one per core), each
 #   from a checkout with no runs/ or data/ and each about one session long on two cores: transfer-cube's second
-#   training seed (tc-s1); goal-act's SFT-goal and oracle rows for one TASK (sft-oracle); item 5's video ablation
-#   over 3 seeds for one TASK (video). Rows come out in docs/evals/ to commit.
+#   training seed (tc-s1; its DP row, the baseline of the seed-1 table, is the one lane tc-s1-dp); goal-act's
+#   SFT-goal and oracle rows for one TASK (sft-oracle); item 5's video ablation over 3 seeds for one TASK (video).
+#   Rows come out in docs/evals/ to commit.
 # A missing demonstration set is recorded first (the same seeds 0-99, so the same episodes as every earlier row:
 # the simulators are deterministic); two-arm-lift's one set has geometry and the three extra cameras, and
 # data/demos/two-arm-lift-mv is a link to it. A recorded set is checked bitwise against its committed digest
@@ -66,6 +67,11 @@ case $1 in
     STEPS=2000 TAG=-ft INIT=$P/transfer-cube-act-s1/train/policy/model EXTRA="--set train.export=last" \
       scripts/results15_policy.sh goal-act transfer-cube 1
     SEED=1 BASELINE="ACT (temporal ensembling)" scripts/results15_closed_loop.sh transfer-cube 10 10 act ;;
+  issue15-tc-s1-dp)  # DP at training seed 1 (the recipe of seed 0's row) and its row: the paired baseline of the
+    # seed-1 table; then that table again with every seed-1 row (DP, ACT, CogRobot)
+    demos transfer-cube
+    STEPS=6000 scripts/results15_policy.sh diffusion-policy transfer-cube 1
+    SEED=1 scripts/results15_closed_loop.sh transfer-cube 10 10 dp ;;
   issue15-sft-oracle-a)  # TASK=...; with issue15-sft-oracle-b beside it: goal-act's SFT-goal row (the SFT twin
     # planner, seed 0) and, from lane b, its oracle row; the seed-0 goal-act recipe of docs/results.md
     demos $TASK
