@@ -12,7 +12,8 @@
 #   from a checkout with no runs/ or data/ and each about one session long on two cores: transfer-cube's second
 #   training seed (tc-s1; its DP row, the baseline of the seed-1 table, is the one lane tc-s1-dp); goal-act's
 #   SFT-goal and oracle rows for one TASK (sft-oracle); item 5's video ablation over 3 seeds for one TASK (video).
-#   Rows come out in docs/evals/ to commit.
+#   Rows come out in docs/evals/ to commit. issue15-curves (one lane): the planner trained until its held-out
+#   scores stop improving (item 3's learning curves for text-to-flow and flow-to-video), then its goal-act row.
 # A missing demonstration set is recorded first (the same seeds 0-99, so the same episodes as every earlier row:
 # the simulators are deterministic); two-arm-lift's one set has geometry and the three extra cameras, and
 # data/demos/two-arm-lift-mv is a link to it. A recorded set is checked bitwise against its committed digest
@@ -40,7 +41,7 @@ demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
       || echo "$0: data/demos/$1 differs from $digest (see runs/logs/demos-$1.log): rows from it are not on the same episodes"
   else mkdir -p docs/evals/demos && .venv/bin/python scripts/demos_digest.py data/demos/$1 --out $digest; fi
 }
-case $1 in issue15-sft-oracle-*|issue15-video-*) : "${TASK:?$0 $1 needs TASK=two-arm-lift or TASK=transfer-cube}" ;; esac
+case $1 in issue15-sft-oracle-*|issue15-video-*|issue15-curves) : "${TASK:?$0 $1 needs TASK=two-arm-lift or TASK=transfer-cube}" ;; esac
 case $1 in
   issue17-tal)  # DP3 with colour and its row (unless its row is committed in docs/evals), then rdt-small and its row
     demos two-arm-lift
@@ -84,6 +85,18 @@ case $1 in
     STEPS=2000 TAG=-ft INIT=$P/$TASK-act-s0/train/policy/model EXTRA="--set train.export=last" \
       scripts/results15_policy.sh goal-act $TASK 0
     scripts/results15_closed_loop.sh $TASK 10 10 gact-oracle ;;
+  issue15-curves)  # TASK=...; item 3 for the planner, one lane: text-to-flow, then flow-to-video, scored on the held-out
+    # clips every 500 steps (EPE; PSNR from the ground-truth flow) until 4 scores in a row without improvement (at
+    # most 9000 steps), the best weights kept; the video ablation's prepared clips and autoencoder are reused (its
+    # --out is this run's output_dir). Then goal-act with goals from it, the row gact-curves.
+    demos $TASK
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 run \
+      --config configs/$TASK.yaml --set output_dir=runs/results15/video --run-dir runs/results15/curves/$TASK \
+      --set train.steps=9000 --set train.eval_every=500 --set train.patience=4 --set train.per_task.autoencoder.steps=800 \
+      --set train.per_task.autoencoder.eval_every=0 --set train.per_task.autoencoder.patience=0 \
+      >> runs/logs/curves-$TASK.log 2>&1
+    wait_for $P/$TASK-goal-act-s0-ft/train/policy/summary.json
+    scripts/results15_closed_loop.sh $TASK 10 10 gact-curves ;;
   issue15-video-a|issue15-video-b)  # TASK=...; both lanes at once: item 5's video ablation, 3 seeds, as two
     # ablate shards on one --out (a stage both need is made once); the lane that finishes second writes the table
     i=0; [ $1 = issue15-video-b ] && i=1
@@ -94,6 +107,6 @@ case $1 in
     scripts/results15_video.sh $TASK 3
     mkdir -p docs/evals/video  # the table to commit (runs/ does not outlive a checkout)
     for f in md json; do cp runs/results15/video/ablation.$f docs/evals/video/ablation-$TASK-3seeds.$f; done ;;
-  *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue17-tal|issue17-tc | issue15-tc-s1-a|b |"\
-       "issue15-sft-oracle-a|b | issue15-video-a|b"; exit 2 ;;
+  *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue17-tal|issue17-tc | issue15-tc-s1-a|b | issue15-tc-s1-dp |"\
+       "issue15-sft-oracle-a|b | issue15-video-a|b | issue15-curves"; exit 2 ;;
 esac

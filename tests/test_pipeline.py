@@ -499,6 +499,24 @@ def test_a_field_added_later_keeps_old_runs_their_digest_at_its_old_behaviour():
     )
 
 
+def test_the_sampling_steps_key_a_generator_training_only_when_held_out_scores_pick_its_weights():
+    """With train.eval_every the exported weights are the best-scoring ones, scored at the run's sampling steps
+    (text-to-flow: flow_steps): other steps may pick other weights, so they redo the training; without it the
+    steps only change the evaluation, and the trained models stay reused."""
+    from cogrobot.experiment.stages import _train_fingerprint
+
+    def prints(*sets):
+        c = load_config(None, sets=list(sets))
+        return _train_fingerprint("text-to-flow", c), _train_fingerprint("flow-to-video", c)
+
+    assert prints("sampling.flow_steps=1") == prints("sampling.flow_steps=4")  # eval_every 0: not read
+    scored = ("train.eval_every=100",)
+    flow_1, video_1 = prints(*scored, "sampling.flow_steps=1", "sampling.steps=10")
+    flow_4, video_4 = prints(*scored, "sampling.flow_steps=4", "sampling.steps=10")
+    assert flow_1 != flow_4 and video_1 == video_4  # the video is scored at `steps`
+    assert prints(*scored, "sampling.flow_steps=1", "sampling.steps=6")[1] != video_1
+
+
 def stages_bookkeeping():
     from cogrobot.experiment.stages import _BOOKKEEPING
 

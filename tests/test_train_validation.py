@@ -20,7 +20,9 @@ SETS = ("train.steps=4", "train.eval_every=2", "train.eval_clips=3")
 
 
 def test_generators_are_scored_on_held_out_clips(tmp_path, tiny, tiny_data):
-    config = tiny.video_config(*SETS)
+    """Text-to-flow is scored as the run's evaluation samples it (sampling.flow_steps, here 1 against the video
+    tasks' 3): the weights the score picks are the ones the evaluation scores best."""
+    config = tiny.video_config(*SETS, "sampling.steps=3", "sampling.flow_steps=1")
     assembler, run = Assembler(config, get_registry()), RunDir(tmp_path)
     for task in ("autoencoder", "text-to-flow", "sft"):
         summary = train(task, assembler, run, tiny_data, log=lambda s: None)
@@ -32,8 +34,10 @@ def test_generators_are_scored_on_held_out_clips(tmp_path, tiny, tiny_data):
         assert summary["validation"]["best"] == pytest.approx(best)
     # the exported text-to-flow model is the best-scoring one: scoring it again gives its recorded EPE
     flow_rows = [json.loads(ln) for ln in run.training("text-to-flow").val_file.read_text().splitlines()]
-    result, _ = score_flow_run(run, tiny_data, get_registry(), clips=3, seed=config.seed)
-    assert result["epe"]["mean"] == pytest.approx(min(r["epe"] for r in flow_rows), rel=1e-4)
+    result, _ = score_flow_run(run, tiny_data, get_registry(), clips=3, seed=config.seed, steps=1)
+    assert result["epe"]["mean"] == pytest.approx(min(r["epe"] for r in flow_rows), rel=1e-6)
+    other, _ = score_flow_run(run, tiny_data, get_registry(), clips=3, seed=config.seed, steps=3)
+    assert other["epe"]["mean"] != pytest.approx(result["epe"]["mean"], rel=1e-6)  # the steps matter (3e-5 apart here)
     assert result["epe_zero_flow"]["mean"] == pytest.approx(flow_rows[0]["epe_zero"], rel=1e-4)
 
 

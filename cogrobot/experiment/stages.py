@@ -67,9 +67,15 @@ _BOOKKEEPING = ("progress", "log_every", "checkpoint_every", "keep_last", "num_w
 
 
 def _train_fingerprint(task: str, config: RunConfig) -> str:
-    """The training settings ``task`` really uses: ``train`` with its ``per_task`` entry applied."""
+    """The training settings ``task`` really uses: ``train`` with its ``per_task`` entry applied, and, when held-out
+    scores pick its weights (``eval_every``), the DDIM steps they sample with."""
+    from cogrobot.train.validation import validation_steps
+
     data = without_added(config.train.for_task(task).model_dump(mode="json"), "train")
-    return _hash(json.dumps({k: v for k, v in data.items() if k not in _BOOKKEEPING}, sort_keys=True))
+    data = {k: v for k, v in data.items() if k not in _BOOKKEEPING}
+    if data.get("eval_every") and validation_steps(task, config.sampling) is not None:
+        data["validation_steps"] = validation_steps(task, config.sampling)
+    return _hash(json.dumps(data, sort_keys=True))
 
 
 def _autoencoder_fingerprint(assembler: Assembler) -> str:

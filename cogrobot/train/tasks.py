@@ -172,11 +172,13 @@ def build_task(task: str, assembler: Assembler, run: RunDir, data_dir: str | Pat
 def _validation(task: str, tcfg, data_dir, table, config):
     """The task's held-out score (see :mod:`cogrobot.train.validation`) when ``train.eval_every`` asks for one."""
     from cogrobot.data.dataset import PreparedDataset
-    from cogrobot.train.validation import generator_validation
+    from cogrobot.train.validation import generator_validation, validation_steps
 
     if not tcfg.eval_every:
         return None
-    return generator_validation(task, PreparedDataset(data_dir, "val"), table, tcfg.eval_clips, config.seed)
+    val = PreparedDataset(data_dir, "val")
+    steps = validation_steps(task, config.sampling)
+    return generator_validation(task, val, table, tcfg.eval_clips, config.seed, steps)
 
 
 def _latent_clips(task: str, gen, clips, data_dir, run: RunDir, progress: bool = True) -> Dataset:

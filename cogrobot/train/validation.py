@@ -11,10 +11,12 @@ flow-to-video   ``psnr``: PSNR (dB) of the clip generated from the ground-truth 
 sft             ``psnr``: PSNR (dB) of the clip generated from frame + text           higher
 ==============  ===================================================================  =============
 
-Clip ``k`` of the chosen ones is sampled with noise seed ``seed + k``, so a score is a function of the
-weights alone. Frame 0 is the given condition and is not scored. The same per-clip functions score a
-trained run in :mod:`cogrobot.experiment.scoring`. The scored clips come from the validation episodes
-that the final evaluation also uses; closed-loop success is measured on fresh simulator seeds.
+Clip ``k`` of the chosen ones is sampled with noise seed ``seed + k`` and the run's own DDIM steps
+(:func:`validation_steps`), so a score is a function of the weights alone and the weights it picks are the ones
+the run's evaluation samples the same way (flow-guided compositing, ``sampling.static_px``, is not applied
+here). Frame 0 is the given condition and is not scored. The same per-clip functions score a trained run in
+:mod:`cogrobot.experiment.scoring`. The scored clips come from the validation episodes that the final
+evaluation also uses; closed-loop success is measured on fresh simulator seeds.
 """
 
 from __future__ import annotations
@@ -80,8 +82,20 @@ def clip_psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
     return float(M.psnr_per_clip((pred[:, 1:].clamp(-1, 1) + 1) / 2, (target[:, 1:] + 1) / 2)[0])
 
 
-def generator_validation(task: str, val: PreparedDataset, table, clips: int, seed: int) -> Validation | None:
-    """The held-out score of ``task`` on ``clips`` evenly spaced clips of ``val`` (None when it has none).
+def validation_steps(task: str, sampling) -> int | None:
+    """The DDIM steps ``task``'s held-out score samples with, as the run's evaluation samples (``sampling``, a
+    SamplingConfig): text-to-flow its ``flow_steps`` (else ``steps``), the video tasks ``steps``; None for the
+    autoencoder, which does not sample."""
+    if task == "autoencoder":
+        return None
+    return (sampling.flow_steps or sampling.steps) if task == "text-to-flow" else sampling.steps
+
+
+def generator_validation(
+    task: str, val: PreparedDataset, table, clips: int, seed: int, steps: int | None = None
+) -> Validation | None:
+    """The held-out score of ``task`` on ``clips`` evenly spaced clips of ``val`` (None when it has none), each
+    sampled with ``steps`` DDIM steps (None: the generator's own ``sample_steps``).
 
     ``table`` is the task's text table (tokens and mask per instruction id; unused by the autoencoder).
     """
@@ -108,7 +122,7 @@ def generator_validation(task: str, val: PreparedDataset, table, clips: int, see
         def score(gen):
             epe, zero = [], []
             for k, it in enumerate(items):
-                video = sample_clip(gen, it, *text(it), seed=seed + k)
+                video = sample_clip(gen, it, *text(it), seed=seed + k, steps=steps)
                 e, z = clip_epe(norm, video, it["flow_video"][None], float(it["flow_max_mag"]))
                 epe.append(e)
                 zero.append(z)
@@ -120,7 +134,8 @@ def generator_validation(task: str, val: PreparedDataset, table, clips: int, see
         psnr = []
         for k, it in enumerate(items):
             cond = it["flow_video"][None] if task == "flow-to-video" else None
-            psnr.append(clip_psnr(sample_clip(gen, it, *text(it), seed=seed + k, condition=cond), it["video"][None]))
+            video = sample_clip(gen, it, *text(it), seed=seed + k, steps=steps, condition=cond)
+            psnr.append(clip_psnr(video, it["video"][None]))
         return {"psnr": float(np.mean(psnr))}
 
     return Validation(one_mode(score, len(items)), "psnr", lower_is_better=False)
