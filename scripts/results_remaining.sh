@@ -10,7 +10,7 @@
 #   time for its rows; constant learning rate after warm-up, so a budget can be extended by --resume).
 # issue15-*-a and -b: issue 15's remaining work in packages of two lanes (run a and b at once, one per core), each
 #   from a checkout with no runs/ or data/ and each about one session long on two cores: transfer-cube's second
-#   training seed (tc-s1; its DP row, the baseline of the seed-1 table, is the one lane tc-s1-dp); goal-act's
+#   training seed (tc-s1; its controls, ACT as long and DP, the baseline, are the one lane tc-s1-controls); goal-act's
 #   SFT-goal and oracle rows for one TASK (sft-oracle); item 5's video ablation over 3 seeds for one TASK (video).
 #   Rows come out in docs/evals/ to commit. issue15-curves (one lane): the planner trained until its held-out
 #   scores stop improving (item 3's learning curves for text-to-flow and flow-to-video), then its goal-act row.
@@ -68,9 +68,14 @@ case $1 in
     STEPS=2000 TAG=-ft INIT=$P/transfer-cube-act-s1/train/policy/model EXTRA="--set train.export=last" \
       scripts/results15_policy.sh goal-act transfer-cube 1
     SEED=1 BASELINE="ACT (temporal ensembling)" scripts/results15_closed_loop.sh transfer-cube 10 10 act ;;
-  issue15-tc-s1-dp)  # DP at training seed 1 (the recipe of seed 0's row) and its row: the paired baseline of the
-    # seed-1 table; then that table again with every seed-1 row (DP, ACT, CogRobot)
+  issue15-tc-s1-controls)  # the seed-1 rows' controls (one lane, after issue15-tc-s1-b): ACT continued as long as
+    # goal-act (seed 0's act-ft recipe) and its row, then DP at training seed 1 (seed 0's recipe) and its row, the
+    # paired baseline of the seed-1 table; that table is written again with every seed-1 row
     demos transfer-cube
+    wait_for $P/transfer-cube-act-s1/train/policy/summary.json
+    STEPS=2000 TAG=-ft INIT=$P/transfer-cube-act-s1/train/policy/model EXTRA="--set train.export=last" \
+      scripts/results15_policy.sh act transfer-cube 1
+    SEED=1 BASELINE="ACT (temporal ensembling)" scripts/results15_closed_loop.sh transfer-cube 10 10 act-ft
     STEPS=6000 scripts/results15_policy.sh diffusion-policy transfer-cube 1
     SEED=1 scripts/results15_closed_loop.sh transfer-cube 10 10 dp ;;
   issue15-sft-oracle-a)  # TASK=...; with issue15-sft-oracle-b beside it: goal-act's SFT-goal row (the SFT twin
@@ -107,6 +112,6 @@ case $1 in
     scripts/results15_video.sh $TASK 3
     mkdir -p docs/evals/video  # the table to commit (runs/ does not outlive a checkout)
     for f in md json; do cp runs/results15/video/ablation.$f docs/evals/video/ablation-$TASK-3seeds.$f; done ;;
-  *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue17-tal|issue17-tc | issue15-tc-s1-a|b | issue15-tc-s1-dp |"\
+  *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue17-tal|issue17-tc | issue15-tc-s1-a|b | issue15-tc-s1-controls |"\
        "issue15-sft-oracle-a|b | issue15-video-a|b | issue15-curves"; exit 2 ;;
 esac
