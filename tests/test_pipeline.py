@@ -33,6 +33,14 @@ def cfg(tmp_path, *sets):
     return load_config(None, sets=[f"output_dir={tmp_path}", *sets])
 
 
+def wait_until_logged(log: list[str], text: str, thread, seconds: float = 10.0) -> None:
+    """Wait (at most ``seconds``) until a message of ``log`` contains ``text`` or ``thread`` has ended."""
+    for _ in range(int(seconds / 0.05)):
+        if any(text in m for m in log):
+            return
+        thread.join(0.05)
+
+
 def test_reuse_shared_cache_and_downstream_redo(tmp_path):
     calls = []
     ctx = run_pipeline(
@@ -91,10 +99,8 @@ def test_two_runs_at_once_make_a_shared_stage_once(tmp_path):
     assert making.wait(20)
     second = threading.Thread(target=run, args=(tmp_path / "b", second_log.append, "conditioner.type=none"))
     second.start()
-    for _ in range(200):  # the second run says it waits, and does not make the stage itself
-        if any("[data] waiting for another run making it or checking it" in m for m in second_log):
-            break
-        second.join(0.05)
+    # the second run says it waits, and does not make the stage itself
+    wait_until_logged(second_log, "[data] waiting for another run making it or checking it", second)
     assert any("waiting for another run" in m for m in second_log) and calls == ["data"], second_log
     release.set()
     first.join(20)
@@ -131,10 +137,7 @@ def test_a_second_process_running_the_same_run_waits_for_the_first_then_reuses_i
     assert training.wait(20)
     second = threading.Thread(target=run, args=(second_log.append,))
     second.start()
-    for _ in range(200):
-        if any(m.startswith("waiting for another process running") for m in second_log):
-            break
-        second.join(0.05)
+    wait_until_logged(second_log, "waiting for another process running", second)
     assert [m for m in second_log if "waiting" in m] == [f"waiting for another process running {tmp_path / 'a'}"]
     assert calls == ["train"], calls  # the second has not started the stage the first is making
     release.set()

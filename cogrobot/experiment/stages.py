@@ -73,8 +73,9 @@ def _train_fingerprint(task: str, config: RunConfig) -> str:
 
     data = without_added(config.train.for_task(task).model_dump(mode="json"), "train")
     data = {k: v for k, v in data.items() if k not in _BOOKKEEPING}
-    if data.get("eval_every") and validation_steps(task, config.sampling) is not None:
-        data["validation_steps"] = validation_steps(task, config.sampling)
+    steps = validation_steps(task, config.sampling) if data.get("eval_every") else None
+    if steps is not None:
+        data["validation_steps"] = steps
     return _hash(json.dumps(data, sort_keys=True))
 
 
