@@ -74,3 +74,45 @@ def test_a_model_trained_on_another_flow_scale_is_scored_in_pixels():
     per_clip_model = {**trained, "mode": "clip"}  # a model trained on per-clip scales follows the clip's
     clip_units = prediction_units(per_clip_model, clipwise)
     assert clip_units.normalizer is clipwise and clip_units.mag(3.0) == 3.0
+
+
+def test_held_out_scores_composite_as_the_evaluation_does(tmp_path, tiny, tiny_data):
+    """With flow-guided compositing (sampling.static_px) text-to-flow and flow-to-video are scored as the
+    evaluation shows them. At a threshold no pixel reaches, every pixel is static: text-to-flow's scored flow is
+    zero flow and flow-to-video's clip is the observed first frame held still; the generated scores sit beside."""
+    from cogrobot.data.dataset import PreparedDataset
+    from cogrobot.train.validation import clip_psnr, evenly_spaced
+
+    config = tiny.video_config("train.steps=2", "train.eval_every=2", "train.eval_clips=3", "sampling.static_px=1e6")
+    assembler, run = Assembler(config, get_registry()), RunDir(tmp_path)
+    for task in ("autoencoder", "text-to-flow", "flow-to-video"):
+        train(task, assembler, run, tiny_data, log=lambda s: None)
+    (flow,) = [json.loads(ln) for ln in run.training("text-to-flow").val_file.read_text().splitlines()]
+    assert flow["epe"] == pytest.approx(flow["epe_zero"], rel=1e-5) and flow["epe_raw"] != pytest.approx(flow["epe"])
+    (video,) = [json.loads(ln) for ln in run.training("flow-to-video").val_file.read_text().splitlines()]
+    val = PreparedDataset(tiny_data, "val")
+    still = []
+    for i in evenly_spaced(len(val), 3):
+        clip = val[i]["video"][None]
+        still.append(clip_psnr(clip[:, :1].expand_as(clip), clip))
+    assert video["psnr"] == pytest.approx(float(np.mean(still)), rel=1e-4)
+    assert video["psnr_raw"] != pytest.approx(video["psnr"])
+
+
+def test_the_compositing_threshold_keys_only_trainings_it_scores():
+    """sampling.static_px is part of a generator training's key only where held-out scores apply it."""
+    from cogrobot.config.run import RunConfig
+    from cogrobot.experiment.stages import _train_fingerprint
+
+    def key(task, *sets):
+        data = {"train": {}, "sampling": {}}
+        for s in sets:
+            (section, field), value = s.split("=")[0].split("."), float(s.split("=")[1])
+            data[section][field] = value
+        return _train_fingerprint(task, RunConfig.model_validate(data))
+
+    assert key("flow-to-video", "sampling.static_px=1.5") == key("flow-to-video", "sampling.static_px=0")
+    scored = ("train.eval_every=100",)
+    assert key("flow-to-video", *scored, "sampling.static_px=1.5") != key("flow-to-video", *scored)
+    assert key("text-to-flow", *scored, "sampling.static_px=1.5") != key("text-to-flow", *scored)
+    assert key("sft", *scored, "sampling.static_px=1.5") == key("sft", *scored)

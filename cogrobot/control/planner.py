@@ -30,7 +30,7 @@ from cogrobot.core import Simulator, TextEncoder, VideoGenerator
 from cogrobot.core.errors import ConfigError
 from cogrobot.data.clips import history_indices, resize_frames
 from cogrobot.data.dataset import to_uint8, to_unit
-from cogrobot.data.flowviz import keep_static, moving_mask
+from cogrobot.data.flowviz import keep_static, static_to_white
 from cogrobot.data.store import FlowNormalizer
 from cogrobot.rundir import RunDir, VideoModels
 
@@ -238,10 +238,7 @@ class VideoPlanner(Planner):
         if self.static_px <= 0:
             return flow_video
         n = FlowNormalizer.from_dict(self.normalizer)
-        moving = moving_mask(flow_video, self.static_px, n.max_mag, n.gamma, wheel=n.wheel)
-        out = flow_video.copy()
-        out[1:][~moving] = 255
-        return out
+        return static_to_white(flow_video, self.static_px, n.max_mag, n.gamma, wheel=n.wheel)
 
     @torch.no_grad()
     def video_from_flow(self, frame: np.ndarray, instruction: str, flow_video: np.ndarray) -> np.ndarray:

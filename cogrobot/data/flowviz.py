@@ -357,6 +357,17 @@ def moving_mask(
     return np.stack(out)
 
 
+def static_to_white(
+    flow_video: np.ndarray, threshold: float, max_mag: float, gamma: float, wheel: str = DEFAULT_WHEEL
+) -> np.ndarray:
+    """``flow_video`` (F, H, W, 3) uint8 with the pixels outside :func:`moving_mask` set to white (zero flow): the
+    motion a clip composited by :func:`keep_static` shows. ``threshold`` <= 0: a copy."""
+    out = np.array(flow_video, copy=True)
+    if threshold > 0:
+        out[1:][~moving_mask(out, threshold, max_mag, gamma, wheel=wheel)] = 255
+    return out
+
+
 def keep_static(
     frames: np.ndarray,
     flow_video: np.ndarray,

@@ -68,14 +68,18 @@ _BOOKKEEPING = ("progress", "log_every", "checkpoint_every", "keep_last", "num_w
 
 def _train_fingerprint(task: str, config: RunConfig) -> str:
     """The training settings ``task`` really uses: ``train`` with its ``per_task`` entry applied, and, when held-out
-    scores pick its weights (``eval_every``), the DDIM steps they sample with."""
-    from cogrobot.train.validation import validation_steps
+    scores pick its weights (``eval_every``), how they sample: the DDIM steps and (when it applies) the compositing
+    threshold."""
+    from cogrobot.train.validation import validation_static_px, validation_steps
 
     data = without_added(config.train.for_task(task).model_dump(mode="json"), "train")
     data = {k: v for k, v in data.items() if k not in _BOOKKEEPING}
-    steps = validation_steps(task, config.sampling) if data.get("eval_every") else None
-    if steps is not None:
-        data["validation_steps"] = steps
+    if data.get("eval_every"):
+        steps, static_px = validation_steps(task, config.sampling), validation_static_px(task, config.sampling)
+        if steps is not None:
+            data["validation_steps"] = steps
+        if static_px > 0:  # absent at 0, so keys made before held-out scores composited stay themselves
+            data["validation_static_px"] = static_px
     return _hash(json.dumps(data, sort_keys=True))
 
 

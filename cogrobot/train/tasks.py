@@ -172,13 +172,13 @@ def build_task(task: str, assembler: Assembler, run: RunDir, data_dir: str | Pat
 def _validation(task: str, tcfg, data_dir, table, config):
     """The task's held-out score (see :mod:`cogrobot.train.validation`) when ``train.eval_every`` asks for one."""
     from cogrobot.data.dataset import PreparedDataset
-    from cogrobot.train.validation import generator_validation, validation_steps
+    from cogrobot.train.validation import generator_validation, validation_static_px, validation_steps
 
     if not tcfg.eval_every:
         return None
     val = PreparedDataset(data_dir, "val")
-    steps = validation_steps(task, config.sampling)
-    return generator_validation(task, val, table, tcfg.eval_clips, config.seed, steps)
+    steps, static_px = validation_steps(task, config.sampling), validation_static_px(task, config.sampling)
+    return generator_validation(task, val, table, tcfg.eval_clips, config.seed, steps, static_px)
 
 
 def _latent_clips(task: str, gen, clips, data_dir, run: RunDir, progress: bool = True) -> Dataset:

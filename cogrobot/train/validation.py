@@ -13,8 +13,11 @@ sft             ``psnr``: PSNR (dB) of the clip generated from frame + text     
 
 Clip ``k`` of the chosen ones is sampled with noise seed ``seed + k`` and the run's own DDIM steps
 (:func:`validation_steps`), so a score is a function of the weights alone and the weights it picks are the ones
-the run's evaluation samples the same way (flow-guided compositing, ``sampling.static_px``, is not applied
-here). Frame 0 is the given condition and is not scored. The same per-clip functions score a trained run in
+the run's evaluation samples the same way. With flow-guided compositing (``sampling.static_px`` > 0,
+:func:`validation_static_px`) the scores are the evaluation's too: text-to-flow's EPE is of its flow with the
+pixels compositing treats as static set to zero (``epe_raw``: as generated), flow-to-video's PSNR of its clip
+composited with the ground-truth flow it was given (``psnr_raw``: as generated). Frame 0 is the given
+condition and is not scored. The same per-clip functions score a trained run in
 :mod:`cogrobot.experiment.scoring`. The scored clips come from the validation episodes that the final
 evaluation also uses; closed-loop success is measured on fresh simulator seeds.
 """
@@ -25,7 +28,8 @@ import numpy as np
 import torch
 
 from cogrobot import runtime
-from cogrobot.data.dataset import PreparedDataset, to_uint8
+from cogrobot.data.dataset import PreparedDataset, to_uint8, to_unit
+from cogrobot.data.flowviz import keep_static, static_to_white
 from cogrobot.data.store import FlowNormalizer
 from cogrobot.eval import metrics as M
 from cogrobot.train.loop import Validation
@@ -91,11 +95,24 @@ def validation_steps(task: str, sampling) -> int | None:
     return (sampling.flow_steps or sampling.steps) if task == "text-to-flow" else sampling.steps
 
 
+def validation_static_px(task: str, sampling) -> float:
+    """The flow-guided compositing threshold (px) ``task``'s held-out score applies, as the run's evaluation does
+    (``sampling.static_px``): text-to-flow's and flow-to-video's; 0 (none) for the other tasks."""
+    return float(sampling.static_px) if task in ("text-to-flow", "flow-to-video") else 0.0
+
+
 def generator_validation(
-    task: str, val: PreparedDataset, table, clips: int, seed: int, steps: int | None = None
+    task: str,
+    val: PreparedDataset,
+    table,
+    clips: int,
+    seed: int,
+    steps: int | None = None,
+    static_px: float = 0.0,
 ) -> Validation | None:
     """The held-out score of ``task`` on ``clips`` evenly spaced clips of ``val`` (None when it has none), each
-    sampled with ``steps`` DDIM steps (None: the generator's own ``sample_steps``).
+    sampled with ``steps`` DDIM steps (None: the generator's own ``sample_steps``); ``static_px`` > 0 scores
+    text-to-flow and flow-to-video as flow-guided compositing with that threshold shows them (module docstring).
 
     ``table`` is the task's text table (tokens and mask per instruction id; unused by the autoencoder).
     """
@@ -120,23 +137,38 @@ def generator_validation(
     if task == "text-to-flow":
 
         def score(gen):
-            epe, zero = [], []
+            epe, zero, raw = [], [], []
             for k, it in enumerate(items):
                 video = sample_clip(gen, it, *text(it), seed=seed + k, steps=steps)
-                e, z = clip_epe(norm, video, it["flow_video"][None], float(it["flow_max_mag"]))
+                mag = float(it["flow_max_mag"])
+                e, z = clip_epe(norm, video, it["flow_video"][None], mag)
+                raw.append(e)
+                if static_px > 0:  # as compositing shows it: zero where the flow says nothing moves
+                    shown = static_to_white(to_uint8(video), static_px, mag, norm.gamma, wheel=norm.wheel)
+                    e, _ = clip_epe(norm, to_unit(shown)[None], it["flow_video"][None], mag)
                 epe.append(e)
                 zero.append(z)
-            return {"epe": float(np.mean(epe)), "epe_zero": float(np.mean(zero))}
+            out = {"epe": float(np.mean(epe)), "epe_zero": float(np.mean(zero))}
+            return out | ({"epe_raw": float(np.mean(raw))} if static_px > 0 else {})
 
         return Validation(one_mode(score, len(items)), "epe")
 
+    composited = static_px > 0 and task == "flow-to-video"
+
     def score(gen):
-        psnr = []
+        psnr, raw = [], []
         for k, it in enumerate(items):
             cond = it["flow_video"][None] if task == "flow-to-video" else None
             video = sample_clip(gen, it, *text(it), seed=seed + k, steps=steps, condition=cond)
-            psnr.append(clip_psnr(video, it["video"][None]))
-        return {"psnr": float(np.mean(psnr))}
+            raw.append(clip_psnr(video, it["video"][None]))
+            if composited:  # the known frame where the given flow says nothing moves, as the evaluation shows it
+                frames = to_uint8(video)
+                frames[0] = to_uint8(it["video"][None])[0]  # the observation itself, as the planner composites
+                mag = float(it["flow_max_mag"])
+                frames = keep_static(frames, to_uint8(cond), static_px, mag, norm.gamma, wheel=norm.wheel)
+                psnr.append(clip_psnr(to_unit(frames)[None], it["video"][None]))
+        out = {"psnr": float(np.mean(psnr if composited else raw))}
+        return out | ({"psnr_raw": float(np.mean(raw))} if composited else {})
 
     return Validation(one_mode(score, len(items)), "psnr", lower_is_better=False)
 
