@@ -20,6 +20,9 @@
 # (docs/evals/demos/TASK.sha256, scripts/demos_digest.py).
 cd "$(dirname "$0")/.."
 set -e
+# this checkout's code, not the one the venv's editable install maps cogrobot to: a lane run from a worktree
+# (with .venv linked to another checkout's) runs the code of its commit while that checkout moves on
+export PYTHONPATH="$PWD:$PWD/plugins_contrib/cogrobot-film${PYTHONPATH:+:$PYTHONPATH}"
 P=runs/results15/policy
 wait_for() { until [ -e "$1" ]; do sleep 60; done; }  # a file the lane beside this one makes
 demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
