@@ -81,12 +81,13 @@ case $1 in
     SEED=1 BASELINE="ACT (temporal ensembling)" scripts/results15_closed_loop.sh transfer-cube 10 10 act-ft
     STEPS=6000 scripts/results15_policy.sh diffusion-policy transfer-cube 1
     SEED=1 scripts/results15_closed_loop.sh transfer-cube 10 10 dp ;;
-  issue15-sft-oracle-a)  # TASK=...; with issue15-sft-oracle-b beside it: goal-act's SFT-goal row (the SFT twin
-    # planner, seed 0) and, from lane b, its oracle row; the seed-0 goal-act recipe of docs/results.md
+  issue15-sft-oracle-a)  # TASK=...; with issue15-sft-oracle-b beside it: goal-act's SFT-goal and flow-route rows
+    # (the seed-0 planner pair of the video ablation, SFT twin and flow route, made unless made) and, from lane b,
+    # its oracle row: the three goal sources on one policy, the seed-0 goal-act recipe of docs/results.md
     demos $TASK
-    OVER=conditioner=none scripts/results15_video.sh $TASK 1
+    scripts/results15_video.sh $TASK 1
     wait_for $P/$TASK-goal-act-s0-ft/train/policy/summary.json
-    scripts/results15_closed_loop.sh $TASK 10 10 gact-sft ;;
+    scripts/results15_closed_loop.sh $TASK 10 10 gact-sft gact-flow ;;
   issue15-sft-oracle-b)  # ACT seed 0 (4500 steps, last weights), goal-act fine-tuned from it, the oracle row
     wait_for data/demos/$TASK-mv
     STEPS=4500 EXTRA="--set train.export=last" scripts/results15_policy.sh act $TASK 0
