@@ -223,3 +223,31 @@ def test_one_plain_sentence_per_baseline():
     assert against.startswith("Flow-guided video beats SFT video (the same generator without flow) by 1.00 dB")
     assert ssim.startswith("Flow-guided video beats SFT video (the same generator without flow) by 0.050 SSIM")
     assert "(paired 95% interval 0.050 to 0.050)" in ssim, ssim
+
+
+def test_flow_against_sft_over_training_seeds():
+    """Several training seeds scored on one set of clips: per clip, flow - SFT averaged over the seeds, then the
+    interval over the clips (the clip the unit, as for one seed); clips scored by one seed only give none."""
+    from cogrobot.eval.evaluate import paired_over_seeds
+    from cogrobot.experiment.ablate import over_seeds
+
+    def result(values: dict, ids=("a", "b", "c", "d")):
+        clips = [{"id": i, "psnr": v} for i, v in zip(ids, values)]
+        return {"clips": clips, "metrics": {"psnr": {"available": True, "unit": "dB", "better": "higher"}}}
+
+    sft = [result([20.0, 21.0, 22.0, 23.0]), result([20.5, 21.5, 22.5, 23.5])]
+    flow = [
+        result([21.0, 21.5, 23.0, 23.8]),
+        result([21.1, 22.3, 23.1, 24.5]),
+    ]  # seed diffs 1, .5, 1, .8 / .6, .8, .6, 1
+    pairs = list(zip(flow, sft))
+    diff = paired_over_seeds(pairs, "psnr")
+    want = summarize([0.8, 0.65, 0.8, 0.9])  # per clip, the mean over the two seeds
+    assert {k: pytest.approx(v) for k, v in want.items()} == diff
+    (line,) = over_seeds(pairs)
+    assert (
+        line.startswith("2 seeds, per clip averaged over them: Flow-guided video beats SFT video") and "0.79 dB" in line
+    )
+    other = result([21.0, 21.5, 23.0, 23.8], ids=("a", "b", "c", "e"))  # a seed scored on other clips
+    assert paired_over_seeds([pairs[0], (other, result([20.0] * 4, ids=("a", "b", "c", "e")))], "psnr") is None
+    assert paired_over_seeds([(result([21.0, None, 23.0, 23.8]), sft[0])], "psnr") is None  # a clip lacks a value

@@ -269,6 +269,14 @@ def test_eval_video_scores_a_run_trained_stage_by_stage(tmp_path, run, tiny_data
     assert m["psnr"]["available"] and m["psnr"]["n"] == metrics["n_clips"]
     assert m["epe"]["available"] and m["psnr_gt_flow"]["available"]  # text-to-flow's flow, and the GT-flow clip
     assert (run / "metrics.md").read_text().startswith("| Metric |")
+    # --out: the run's own scores stay; the same models on one clip more are written beside them
+    before = (run / "metrics.json").read_bytes()
+    more = CliRunner().invoke(
+        main, ["eval-video", "--run", str(run), "--clips", "3", "--steps", "2", "--out", str(tmp_path / "o")]
+    )
+    assert more.exit_code == 0, more.output
+    assert (run / "metrics.json").read_bytes() == before and (tmp_path / "o" / "metrics.md").is_file()
+    assert read_json(tmp_path / "o" / "metrics.json")["n_clips"] == min(3, len(PreparedDataset(tiny_data, "val")))
     empty = tmp_path / "empty"
     (empty / "train" / "autoencoder").mkdir(parents=True)
     bad = CliRunner().invoke(main, ["eval-video", "--run", str(empty)])

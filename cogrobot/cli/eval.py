@@ -256,14 +256,24 @@ def eval_table(evals, labels, baseline, runs, out):
 @click.option("--clips", default=16, show_default=True, type=click.IntRange(1), help="Validation clips, evenly spaced.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Sampling noise seed (clip i uses seed + i).")
 @click.option("--steps", default=10, show_default=True, type=click.IntRange(1), help="DDIM steps per generated video.")
-def eval_video(run_dir, data_dir, clips, seed, steps):
+@click.option(
+    "--out",
+    "out_dir",
+    default=None,
+    type=click.Path(file_okay=False),
+    help="Folder for metrics.json and metrics.md (default: the run's own, replacing the scores it holds).",
+)
+def eval_video(run_dir, data_dir, clips, seed, steps, out_dir):
     """Video metrics of a run trained stage by stage (`cogrobot train ...`), as `cogrobot run` scores its own.
 
     Plans each clip from its first frame and instruction (text-to-flow then flow-to-video, or sft),
     scores PSNR/SSIM/LPIPS/FVD, flow EPE against zero flow, a still frame, the autoencoder's ceiling and,
     for flow-to-video, the clip from the ground-truth flow; writes RUN/metrics.json and metrics.md.
-    LPIPS/FVD weights come from the `eval` section of the video model's run.yaml.
+    LPIPS/FVD weights come from the `eval` section of the video model's run.yaml. `--out` keeps a run's
+    own scores: e.g. the same models scored on more clips beside them.
     """
+    from pathlib import Path
+
     from cogrobot.core.errors import ConfigError
     from cogrobot.eval.evaluate import markdown_table, write_metrics
     from cogrobot.experiment.scoring import score_video_run
@@ -279,10 +289,14 @@ def eval_video(run_dir, data_dir, clips, seed, steps):
     result, _, video_task = score_video_run(
         run, data_dir, get_registry(), clips=clips, seed=seed, steps=steps, eval_config=config.eval
     )
-    path = write_metrics(result, run.metrics_file, run.metrics_table)
+    json_path, table_path = run.metrics_file, run.metrics_table
+    if out_dir:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        json_path, table_path = Path(out_dir) / json_path.name, Path(out_dir) / table_path.name
+    path = write_metrics(result, json_path, table_path)
     click.echo(f"{video_task}: {len(result['clips'])} clips of {data_dir} (val), seed {seed}, {steps} DDIM steps")
     click.echo(markdown_table(result), nl=False)
-    click.echo(f"wrote {path} and {run.metrics_table.name}")
+    click.echo(f"wrote {path} and {table_path.name}")
 
 
 @click.command("eval-flow")

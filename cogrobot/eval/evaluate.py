@@ -298,6 +298,27 @@ def paired(result: dict[str, Any], metric: str, baseline: str, other: dict[str, 
     return summarize(diffs)
 
 
+def paired_over_seeds(pairs: list[tuple[dict[str, Any], dict[str, Any]]], metric: str):
+    """The per-clip difference in ``metric`` of runs against their twins, averaged over the seeds, then
+    summarised over the clips (mean, ci_low, ci_high, n): the comparison of several training seeds scored on
+    one set of clips, with the clip the unit, as :func:`paired` is for one. ``pairs``: (a run's result, its
+    twin's) per seed, clips matched by id; None when a clip lacks a value or the seeds scored other clips."""
+    per_seed = []
+    for result, twin in pairs:
+        base = {c["id"]: c.get(metric) for c in twin["clips"]}
+        diffs = {
+            c["id"]: c[metric] - base[c["id"]]
+            for c in result["clips"]
+            if c.get(metric) is not None and base.get(c["id"]) is not None
+        }
+        if not diffs or len(diffs) < len(result["clips"]):
+            return None
+        per_seed.append(diffs)
+    if not per_seed or any(d.keys() != per_seed[0].keys() for d in per_seed):
+        return None
+    return summarize([float(np.mean([d[i] for d in per_seed])) for i in sorted(per_seed[0])])
+
+
 #: The baselines a video run is compared with: (its metric, the baseline's, what the baseline is).
 BASELINES = (
     ("psnr", "psnr_still", "copying the first frame"),

@@ -172,12 +172,14 @@ def run_ablation(
 def against_sft(jobs: list[tuple]) -> list[str]:
     """Sentences per flow-guided run that has an SFT twin (the same dataset, seed and other values with
     ``conditioner=none``): does it beat it on PSNR, SSIM (and LPIPS where scored), paired over the clips
-    both scored (see ``baseline_sentences``)."""
+    both scored (see ``baseline_sentences``); then, for a variant with two seeds or more, the same over its
+    seeds (:func:`over_seeds`)."""
     from cogrobot.eval.evaluate import SFT_TWIN, baseline_sentences
     from cogrobot.rundir import RunDir
 
     runs = {(d, label(v), s): run_dir for d, v, s, _, run_dir in jobs}
     out = []
+    pairs: dict[tuple[str, str], list] = {}  # (dataset, variant) -> (result, twin's result) per seed
     for dataset, variant, s, _, run_dir in jobs:
         if variant.get("conditioner", "none") == "none":
             continue
@@ -186,9 +188,31 @@ def against_sft(jobs: list[tuple]) -> list[str]:
         if len(files) < 2 or not all(f.is_file() for f in files):
             continue
         result, sft = (json.loads(f.read_text()) for f in files)
+        pairs.setdefault((dataset, label(variant)), []).append((result, sft))
         for sentence in baseline_sentences(result, sft):
             if SFT_TWIN in sentence:  # one per metric both scored (PSNR, SSIM, LPIPS)
                 out.append(f"{dataset} | {label(variant)} | seed {s}: {sentence}")
+    for (dataset, name), group in pairs.items():
+        if len(group) > 1:
+            out += [f"{dataset} | {name} | {line}" for line in over_seeds(group)]
+    return out
+
+
+def over_seeds(pairs: list[tuple[dict, dict]]) -> list[str]:
+    """Whether flow-guided runs beat their SFT twins over several training seeds: one sentence per metric of
+    ``SFT_METRICS`` all scored, from the per-clip difference averaged over the seeds
+    (:func:`~cogrobot.eval.evaluate.paired_over_seeds`). ``pairs``: (flow run's result, its twin's) per seed."""
+    from cogrobot.eval.evaluate import SFT_METRICS, SFT_TWIN, paired_over_seeds, verdict
+
+    out = []
+    for metric in SFT_METRICS:
+        if not all(r["metrics"].get(metric, {}).get("available") for pair in pairs for r in pair):
+            continue
+        diff = paired_over_seeds(pairs, metric)
+        if diff is not None:
+            info = pairs[0][0]["metrics"][metric]
+            line = verdict("Flow-guided video", SFT_TWIN, diff, info["unit"], info["better"], info.get("label", metric))
+            out.append(f"{len(pairs)} seeds, per clip averaged over them: {line}")
     return out
 
 
