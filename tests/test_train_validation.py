@@ -101,15 +101,11 @@ def test_held_out_scores_composite_as_the_evaluation_does(tmp_path, tiny, tiny_d
 
 def test_the_compositing_threshold_keys_only_trainings_it_scores():
     """sampling.static_px is part of a generator training's key only where held-out scores apply it."""
-    from cogrobot.config.run import RunConfig
+    from cogrobot.config import BARE_CONFIG, load_config
     from cogrobot.experiment.stages import _train_fingerprint
 
-    def key(task, *sets):
-        data = {"train": {}, "sampling": {}}
-        for s in sets:
-            (section, field), value = s.split("=")[0].split("."), float(s.split("=")[1])
-            data[section][field] = value
-        return _train_fingerprint(task, RunConfig.model_validate(data))
+    def key(task, *sets):  # every other field at its code default (static_px 0)
+        return _train_fingerprint(task, load_config(BARE_CONFIG, sets=list(sets)))
 
     assert key("flow-to-video", "sampling.static_px=1.5") == key("flow-to-video", "sampling.static_px=0")
     scored = ("train.eval_every=100",)

@@ -287,15 +287,20 @@ def paired(result: dict[str, Any], metric: str, baseline: str, other: dict[str, 
     name = next((k for k, pair in PAIRED.items() if pair == (metric, baseline)), None)
     if other is None and name and result["metrics"].get(name, {}).get("available"):
         return result["metrics"][name]
+    diffs = clip_differences(result, metric, baseline, other)
+    return None if diffs is None else summarize([d for _, d in diffs])
+
+
+def clip_differences(result: dict[str, Any], metric: str, baseline: str, other: dict[str, Any] | None = None):
+    """[(clip id, ``metric - baseline``)] over ``result``'s clips, the baseline ``result``'s own or, with
+    ``other``, ``other``'s on the clip of the same id; None when any clip lacks either value."""
     base = {c["id"]: c.get(baseline) for c in (other or result)["clips"]}
     diffs = [
-        c.get(metric) - base[c["id"]]
+        (c["id"], c[metric] - base[c["id"]])
         for c in result["clips"]
         if c.get(metric) is not None and base.get(c["id"]) is not None
     ]
-    if not diffs or len(diffs) < len(result["clips"]):
-        return None
-    return summarize(diffs)
+    return diffs if diffs and len(diffs) == len(result["clips"]) else None
 
 
 def paired_over_seeds(pairs: list[tuple[dict[str, Any], dict[str, Any]]], metric: str):
@@ -305,15 +310,10 @@ def paired_over_seeds(pairs: list[tuple[dict[str, Any], dict[str, Any]]], metric
     twin's) per seed, clips matched by id; None when a clip lacks a value or the seeds scored other clips."""
     per_seed = []
     for result, twin in pairs:
-        base = {c["id"]: c.get(metric) for c in twin["clips"]}
-        diffs = {
-            c["id"]: c[metric] - base[c["id"]]
-            for c in result["clips"]
-            if c.get(metric) is not None and base.get(c["id"]) is not None
-        }
-        if not diffs or len(diffs) < len(result["clips"]):
+        diffs = clip_differences(result, metric, metric, twin)
+        if diffs is None:
             return None
-        per_seed.append(diffs)
+        per_seed.append(dict(diffs))
     if not per_seed or any(d.keys() != per_seed[0].keys() for d in per_seed):
         return None
     return summarize([float(np.mean([d[i] for d in per_seed])) for i in sorted(per_seed[0])])
