@@ -124,6 +124,17 @@ def test_ablation_table_over_conditioners(tmp_path, tiny):
     assert against.startswith("synthetic | conditioner=concat | seed 0: Flow-guided video ") and "SFT video" in against
     assert " dB" in against and " SSIM" in ssim and "SFT video" in ssim, (against, ssim)  # PSNR, then SSIM
     assert f"- {against}" in (out / "ablation.md").read_text() and f"- {ssim}" in (out / "ablation.md").read_text()
+    assert (out / "synthetic/ablation.md").read_text() == (out / "ablation.md").read_text()  # its dataset's table
+    # a later call on the same --out for another dataset rewrites out/'s table but keeps out/synthetic/'s
+    r = CliRunner().invoke(
+        main, ["ablate", str(config), "--set", "name=other", "--over", "conditioner=concat", "--out", str(out)],
+        catch_exceptions=False,
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "| other | conditioner=concat |" in (out / "ablation.md").read_text()
+    assert "| other |" in (out / "other/ablation.md").read_text()
+    kept = json.loads((out / "synthetic/ablation.json").read_text())
+    assert [e["variant"] for e in kept["table"]] == ["conditioner=none", "conditioner=concat"] and kept["against_sft"]
 
 
 def test_an_ablation_shared_by_shards_then_tabled_reuses_every_run(tmp_path, tiny):

@@ -116,7 +116,9 @@ def run_ablation(
     plan: bool = False,
     shard: tuple[int, int] | None = None,
 ) -> dict:
-    """Run every (dataset, variant, seed); write ``ablation.json`` and ``ablation.md`` into ``out``. ``plan``: only
+    """Run every (dataset, variant, seed); write ``ablation.json`` and ``ablation.md`` into ``out`` (every dataset of
+    this call) and into ``out/DATASET`` (that dataset's runs only, kept when a later call with the same ``out``
+    ablates another dataset and rewrites ``out``'s). ``plan``: only
     say, run by run, which stages would be reused and which would run; returns ``{"plan": [...]}``, writes nothing.
 
     ``shard=(i, n)``: run only every n-th job from job i (in the order variant by variant, seed by seed), so n
@@ -161,11 +163,19 @@ def run_ablation(
         )
     if shard is not None:
         return {"over": over, "seeds": seeds, "runs": rows, "shard": list(shard)}
+    datasets = list(dict.fromkeys(r["dataset"] for r in rows))
+    for dataset in datasets:  # out/DATASET/: that dataset's table, which a later call on another dataset keeps
+        _write_table(out / dataset, [r for r in rows if r["dataset"] == dataset], [j for j in jobs if j[0] == dataset],
+                     over, seeds)  # fmt: skip
+    return _write_table(out, rows, jobs, over, seeds)  # out/: this call's table, every dataset in it
+
+
+def _write_table(where: Path, rows: list[dict], jobs: list[tuple], over: list[str], seeds: int) -> dict:
     table = aggregate(rows)
     against = against_sft(jobs)
     result = {"over": over, "seeds": seeds, "runs": rows, "table": table, "against_sft": against}
-    write_json(out / "ablation.json", result)
-    write_text(out / "ablation.md", markdown(table, seeds, against))
+    write_json(where / "ablation.json", result)
+    write_text(where / "ablation.md", markdown(table, seeds, against))
     return result
 
 
