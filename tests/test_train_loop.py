@@ -233,6 +233,40 @@ def test_validation_survives_a_resume(tmp_path):
     assert read_checkpoint(list_checkpoints(part / "checkpoints")[-1])["state"]["validation"]["best_step"] is not None
 
 
+def test_curves_show_each_training_where_it_stands_through_links_and_once(tmp_path):
+    """`cogrobot train curves`: per evaluation the scores and the mean training loss since the evaluation before,
+    the best step in bold; a training that stopped early, one killed mid-way (no summary) and one reached through
+    a run's link to it are each shown once; a folder without held-out scores is a one-line error."""
+    from click.testing import CliRunner
+
+    from cogrobot.cli import main
+
+    stopped, killed = tmp_path / "abl/cache/a/train/toy", tmp_path / "abl/runs/b/train/toy"
+    Trainer(validated_task([3.0, 1.0, 2.0, 2.5]), toy_config(eval_every=5, patience=2), stopped, seed=3).fit()
+    Trainer(validated_task(), toy_config(steps=20, eval_every=5), killed, seed=3).fit()
+    (killed / "summary.json").unlink()  # as a training killed after its step-20 checkpoint leaves it
+    (tmp_path / "abl/runs/a/train").mkdir(parents=True)
+    (tmp_path / "abl/runs/a/train/toy").symlink_to(stopped)  # a run's link to a shared training
+    r = CliRunner().invoke(main, ["train", "curves", str(tmp_path / "abl/runs"), str(tmp_path / "abl")])
+    assert r.exit_code == 0, r.output
+    assert r.output.count("(toy): best mse") == 2, r.output  # the linked training once, under the run's path
+    head = f"{tmp_path}/abl/runs/a/train/toy (toy): best mse 1 at step 10; stopped early at step 20: no better mse in 2"
+    assert head in r.output, r.output
+    assert "newest checkpoint at step 20" in r.output and "unfinished" in r.output
+    loss = losses(stopped)
+    mean = sum(v for k, v in loss.items() if 5 < k <= 10) / 5
+    assert f"| **10** | **{mean:.4g}** | **1** | **1** |" in r.output, r.output  # steps 6-10's mean loss, bold
+    assert "| 15 | " in r.output and "| **15**" not in r.output
+    r = CliRunner().invoke(main, ["train", "curves", str(tmp_path / "abl/runs"), "--json"])
+    got = json.loads(r.output)
+    assert [c["status"] for c in got] == ["stopped", "unfinished"], got
+    assert [x["step"] for x in got[0]["rows"]] == [5, 10, 15, 20], got
+    (tmp_path / "empty").mkdir()
+    r = CliRunner().invoke(main, ["train", "curves", str(tmp_path / "empty")])
+    assert r.exit_code != 0 and "no training with held-out scores (train/<task>/val.jsonl) there" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1, r.output
+
+
 def test_a_resume_scored_by_another_metric_is_refused(tmp_path):
     """A best of one metric (an open-loop error) cannot be compared with another (a rollout success rate)."""
     Trainer(validated_task(), toy_config(steps=10, eval_every=5), tmp_path, seed=3).fit()

@@ -1,4 +1,4 @@
-"""``cogrobot train autoencoder | text-to-flow | flow-to-video | sft | policy | export | prune``.
+"""``cogrobot train autoencoder | text-to-flow | flow-to-video | sft | policy | export | curves | prune``.
 
 Every subcommand takes the run config options (``--config``, ``--generator``, ``--set train.lr=...``),
 its data (``--data`` prepared clips, or ``--episodes`` for the policy) and the run directory; it trains
@@ -181,6 +181,20 @@ def export(source, out, weights):
     from cogrobot.train.state import export_checkpoint
 
     click.echo(f"wrote {export_checkpoint(source, out, get_registry(), ema=weights == 'ema')}")
+
+
+@train.command("curves")
+@click.argument("paths", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print the curves as JSON instead of markdown tables.")
+def curves(paths, as_json):
+    """Held-out learning curves of every training under PATHS (a training folder, a run, an ablation's output,
+    runs/) that scores held-out data (train.eval_every > 0): per evaluation its scores and the mean training loss
+    since the one before, the best step in bold, and whether the training finished, stopped early or is still
+    unfinished. Reads what trainings write, also while they run."""
+    from cogrobot.train.curves import find_curves, markdown
+
+    found = find_curves(list(paths))
+    click.echo(json.dumps(found, indent=1) if as_json else "\n".join(markdown(c) for c in found))
 
 
 @train.command("prune")

@@ -20,6 +20,7 @@ import os
 import random
 import re
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -241,6 +242,26 @@ def _size(path: Path) -> int:
     return total
 
 
+def walk_folders(roots: list[str | Path], follow_links: bool = False) -> Iterator[Path]:
+    """Every folder under ``roots`` (each root included), in path order, each real folder once, not descending into
+    ``checkpoints/`` or ``latents/`` folders (nothing of a training's layout lies inside them). ``follow_links``: also
+    through linked folders (a run's ``train/<task>`` that links to a shared training; a folder reached by two paths
+    is yielded once, under the first), else links are not entered."""
+    seen: set[Path] = set()
+    for root in roots:
+        for folder, dirs, _ in os.walk(os.path.abspath(root), followlinks=follow_links):
+            here, real = Path(folder), Path(folder).resolve()
+            if real in seen:  # a folder reached again (through a link, or a root given twice)
+                dirs[:] = []
+                continue
+            seen.add(real)
+            if here.name in ("checkpoints", "latents"):
+                dirs[:] = []
+            else:
+                dirs[:] = sorted(d for d in dirs if follow_links or not os.path.islink(os.path.join(folder, d)))
+            yield here
+
+
 def training_finished(train_dir) -> bool:
     """Whether the training in ``train_dir`` (a cogrobot.rundir.TrainDir) has finished and is not being extended:
     its weights exported and its summary written at (or past) its newest checkpoint's step, and no checkpoint
@@ -277,15 +298,11 @@ def prune_trainings(
         raise ValueError(f"keep {keep}: a training keeps at least its newest checkpoint (1 or more)")
     found: dict[Path, Path] = {}  # resolved -> as found (a root given twice, or through a link, counts once)
     caches: dict[Path, Path] = {}  # a run's own latent cache (<run>/train/latents, no autoencoder of its own)
-    for root in roots:
-        for folder, dirs, _ in os.walk(os.path.abspath(root)):
-            dirs[:] = sorted(d for d in dirs if not os.path.islink(os.path.join(folder, d)))
-            here = Path(folder)
-            if here.parent.name == "train" and ((here / "checkpoints").is_dir() or (here / "latents").is_dir()):
-                found.setdefault(here.resolve(), here)
-            elif latents and here.name == "latents" and here.parent.name == "train":
-                caches.setdefault(here.resolve(), here)
-                dirs[:] = []
+    for here in walk_folders(roots):
+        if here.parent.name == "train" and ((here / "checkpoints").is_dir() or (here / "latents").is_dir()):
+            found.setdefault(here.resolve(), here)
+        elif latents and here.name == "latents" and here.parent.name == "train":
+            caches.setdefault(here.resolve(), here)
     plans = [(cache, True, [cache]) for cache in sorted(caches.values())]  # (folder, finished, what goes)
     for root in sorted(found.values()):
         train_dir = TrainDir(root)
