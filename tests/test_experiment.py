@@ -108,6 +108,23 @@ def test_run_output_and_report(tmp_path, tiny):
     assert table in r.output  # cogrobot run prints metrics.md, the sentences included
 
 
+def test_a_runs_report_shows_the_held_out_curves_of_its_scored_trainings(tmp_path, tiny):
+    config = make_config(tmp_path, tiny, conditioner={"type": "concat"})
+    run_dir = tmp_path / "run"
+    sets = ["--set", "train.eval_every=1", "--set", "train.eval_clips=1"]
+    r = CliRunner().invoke(main, ["run", "--config", str(config), "--run-dir", str(run_dir), *sets])
+    assert r.exit_code == 0, r.output
+    html = (run_dir / "report.html").read_text()
+    assert (
+        "<h2>Held-out scores</h2>" in html and 'alt="held-out scores: autoencoder, text-to-flow, flow-to-video"' in html
+    )
+    for task, metric in (("autoencoder", "psnr"), ("text-to-flow", "epe"), ("flow-to-video", "psnr")):
+        best = json.loads((run_dir / f"train/{task}/summary.json").read_text())["validation"]
+        assert f"{task}: 2 evaluations, best {metric} {best['best']:.4g} at step {best['best_step']}" in html, task
+    plain = CliRunner().invoke(main, ["run", "--config", str(config), "--run-dir", str(tmp_path / "plain")])
+    assert plain.exit_code == 0 and "Held-out scores" not in (tmp_path / "plain/report.html").read_text()
+
+
 def test_ablation_table_over_conditioners(tmp_path, tiny):
     config = make_config(tmp_path, tiny)
     out = tmp_path / "abl"

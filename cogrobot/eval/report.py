@@ -1,7 +1,8 @@
 """``report.html``: one self-contained page per run that opens from disk with no network.
 
 Sections: one sentence per baseline saying whether the model beats it, the metric table (with per-clip
-values), loss curves (matplotlib, from the JSONL logs of every training, one panel per stage),
+values), loss curves (matplotlib, from the JSONL logs of every training, one panel per stage), held-out
+scores per training where they were scored,
 side-by-side animations per validation sample (ground truth | ground-truth flow | generated flow |
 predicted video), optional policy rollouts (issue 7: any list of :class:`Animation`) and the
 config YAML. Every image is an embedded ``data:`` URI (PNG plots, animated GIFs); the page has no
@@ -96,25 +97,57 @@ def curves_caption(curves: dict[str, list[tuple[float, float]]]) -> str:
 
 def loss_plot_png(curves: dict[str, list[tuple[float, float]]]) -> bytes:
     """One small panel per stage (stages differ in scale), log y when every loss is positive."""
+    return _panels_png({stage: ("loss", pts, None) for stage, pts in curves.items()}, log_y=True)
+
+
+def held_out_plot_png(held_out: Mapping[str, Mapping[str, Any]]) -> bytes:
+    """One panel per training: its held-out metric by step, the best step marked (see :func:`write_report`)."""
+    panels = {}
+    for task, c in held_out.items():
+        values = [(r["step"], r.get(c["metric"])) for r in c["rows"]]
+        pts = [(float(x), float(y)) for x, y in values if isinstance(y, (int, float)) and not isinstance(y, bool)]
+        best = next((p for p in pts if p[0] == c.get("best_step")), None)
+        panels[task] = (c["metric"], pts, best)
+    return _panels_png(panels, log_y=False, marker="o")
+
+
+def _panels_png(panels: dict[str, tuple[str, list, tuple | None]], log_y: bool, marker: str | None = None) -> bytes:
+    """One small panel per name: (y label, [(x, y)], a point to mark or None); log y (``log_y``) where every y
+    is positive."""
     from matplotlib.figure import Figure
 
-    n = len(curves)
+    n = len(panels)
     cols = min(n, 3)
     rows = -(-n // cols)
     fig = Figure(figsize=(4 * cols, 2.8 * rows), dpi=90, layout="constrained")
-    for i, (stage, pts) in enumerate(curves.items()):
+    for i, (name, (ylabel, pts, mark)) in enumerate(panels.items()):
         ax = fig.add_subplot(rows, cols, i + 1)
-        steps, losses = zip(*pts)
-        ax.plot(steps, losses, lw=1.2)
-        if min(losses) > 0:
-            ax.set_yscale("log")
-        ax.set_title(stage, fontsize=10)
+        if pts:
+            xs, ys = zip(*pts)
+            ax.plot(xs, ys, lw=1.2, marker=marker, ms=3)
+            if log_y and min(ys) > 0:
+                ax.set_yscale("log")
+        if mark is not None:
+            ax.plot(*mark, marker="*", ms=11, color="tab:red", ls="none", label="best")
+            ax.legend(fontsize=8)
+        ax.set_title(name, fontsize=10)
         ax.set_xlabel("step")
-        ax.set_ylabel("loss")
+        ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()
+
+
+def held_out_caption(held_out: Mapping[str, Mapping[str, Any]]) -> str:
+    """One sentence per training: how many evaluations, its best score and step."""
+    parts = []
+    for task, c in held_out.items():
+        best = (
+            f"best {c['metric']} {c['best']:.4g} at step {c['best_step']}" if c.get("best") is not None else "no best"
+        )
+        parts.append(f"{task}: {len(c['rows'])} evaluations, {best}")
+    return "Held-out scores every train.eval_every steps (the best marked): " + "; ".join(parts) + "."
 
 
 def _img(data: bytes, mime: str, alt: str, cls: str) -> str:
@@ -180,12 +213,15 @@ def write_report(
     samples: Sequence[Sample],
     rollouts: Sequence[Animation] | None = None,
     title: str | None = None,
+    held_out: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Path:
     """Write the report page to ``path`` (atomically) and return it.
 
     ``logs``: see :func:`read_logs` (a run's: ``RunDir.training_logs()``); ``metrics``: the dict from
     :mod:`cogrobot.eval.evaluate` (or None); ``samples``: validation clips; ``rollouts``: policy rollouts
-    (e.g. panels "predicted plan", "executed"), or None to leave the section out.
+    (e.g. panels "predicted plan", "executed"), or None to leave the section out; ``held_out``: by training,
+    its held-out curve (``metric``, ``best``, ``best_step`` and ``rows``, one record of scores per evaluation with
+    its ``step``: :func:`cogrobot.train.curves.curve`), a section of its own when any training has one.
     """
     path = Path(path)
     title = title or f"cogrobot run: {path.parent.resolve().name}"
@@ -197,11 +233,13 @@ def write_report(
             loss += f'<p class="small">{bad} unreadable log lines skipped.</p>'
     else:
         loss = "<p>No loss records (JSON lines with 'step' and 'loss') were found.</p>"
-    sections = [
-        ("Metrics", _metrics_html(metrics)),
-        ("Loss curves", loss),
-        ("Validation samples", _animations_html([s.animation() for s in samples], "No validation samples.")),
-    ]
+    sections = [("Metrics", _metrics_html(metrics)), ("Loss curves", loss)]
+    if held_out:
+        plot = _img(held_out_plot_png(held_out), "image/png", f"held-out scores: {', '.join(held_out)}", "plot")
+        sections.append(("Held-out scores", plot + f'<p class="small">{html.escape(held_out_caption(held_out))}</p>'))
+    sections.append(
+        ("Validation samples", _animations_html([s.animation() for s in samples], "No validation samples."))
+    )
     if rollouts is not None:
         sections.append(("Policy rollouts", _animations_html(rollouts, "No rollouts.")))
     sections.append(("Config", f"<pre>{html.escape(config_yaml)}</pre>"))

@@ -207,6 +207,7 @@ def stage_evaluate(ctx: RunContext, out: Path) -> dict:
 
 def stage_report(ctx: RunContext, out: Path) -> dict:
     from cogrobot.eval.report import Sample, write_report
+    from cogrobot.train.curves import curve
 
     ev = ctx.results["evaluate"]
     arrays = np.load(ctx.outputs["evaluate"] / "samples.npz")
@@ -215,7 +216,9 @@ def stage_report(ctx: RunContext, out: Path) -> dict:
         for j, (cid, text) in enumerate(zip(ev["ids"], ev["text"]))
     ]
     metrics = json.loads(ctx.run.metrics_file.read_text())
-    path = write_report(ctx.run.report_file, ctx.config.to_yaml(), ctx.run.training_logs(), metrics, samples)
+    logs = ctx.run.training_logs()
+    held_out = {t: curve(ctx.run.training(t).root) for t in logs if ctx.run.training(t).val_file.is_file()}
+    path = write_report(ctx.run.report_file, ctx.config.to_yaml(), logs, metrics, samples, held_out=held_out)
     return {"report": str(path)}
 
 
