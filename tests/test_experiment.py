@@ -125,6 +125,28 @@ def test_a_runs_report_shows_the_held_out_curves_of_its_scored_trainings(tmp_pat
     assert plain.exit_code == 0 and "Held-out scores" not in (tmp_path / "plain/report.html").read_text()
 
 
+def test_a_shared_training_shows_in_the_run_while_it_trains(tmp_path, tiny):
+    """The autoencoder and text-to-flow train in the output_dir's shared cache; the run's train/<task> links to
+    them from the start, so `cogrobot train curves RUN` shows a training still running."""
+    from cogrobot.config import load_config
+    from cogrobot.experiment.stages import run_experiment
+    from cogrobot.registry import get_registry
+    from cogrobot.train.curves import find_curves
+
+    cfg = load_config(make_config(tmp_path, tiny, conditioner={"type": "concat"}), sets=["train.eval_every=1"])
+    run_dir, seen = tmp_path / "run", {}
+
+    def log(line: str):
+        for task in ("autoencoder", "text-to-flow"):
+            if line.startswith(f"[{task}] step 1: held-out"):  # mid-training: the first of two held-out scores
+                seen[task] = [(c["task"], c["status"], len(c["rows"])) for c in find_curves([run_dir])]
+
+    run_experiment(cfg, run_dir, registry=get_registry(), log=log)
+    assert seen["autoencoder"] == [("autoencoder", "unfinished", 1)], seen
+    assert ("text-to-flow", "unfinished", 1) in seen["text-to-flow"], seen
+    assert (run_dir / "train/text-to-flow").is_symlink() and "cache" in str((run_dir / "train/text-to-flow").resolve())
+
+
 def test_ablation_table_over_conditioners(tmp_path, tiny):
     config = make_config(tmp_path, tiny)
     out = tmp_path / "abl"

@@ -161,13 +161,22 @@ def stage_prepare(ctx: RunContext, out: Path) -> dict:
     return {"out": str(out), **{k: v for k, v in summary.items() if isinstance(v, (int, float, str, dict, list))}}
 
 
+def _train_shared(task: str, ctx: RunContext, out: Path) -> dict:
+    """Train ``task`` in the shared stage's folder ``out``, linked into the run's ``train/`` before it starts, so
+    the run shows the training while it trains (``cogrobot train curves RUN``, TensorBoard on ``RUN/train``)."""
+    shared = RunDir(out).training(task).root
+    shared.mkdir(parents=True, exist_ok=True)
+    _link(shared, ctx.run.training(task).root)
+    return _train(task, ctx, RunDir(out))
+
+
 def stage_autoencoder(ctx: RunContext, out: Path) -> dict:
-    return _train("autoencoder", ctx, RunDir(out))
+    return _train_shared("autoencoder", ctx, out)
 
 
 def stage_text_to_flow(ctx: RunContext, out: Path) -> dict:
     _attach(ctx, RunDir(out), "autoencoder")
-    return _train("text-to-flow", ctx, RunDir(out))
+    return _train_shared("text-to-flow", ctx, out)
 
 
 def stage_video(ctx: RunContext, out: Path) -> dict:
