@@ -13,7 +13,8 @@
 #   training seed (tc-s1; its controls, ACT as long and DP, the baseline, are the one lane tc-s1-controls); goal-act's
 #   SFT-goal and oracle rows for one TASK (sft-oracle); item 5's video ablation over 3 seeds for one TASK (video).
 #   Rows come out in docs/evals/ to commit. issue15-curves (one lane): the planner trained until its held-out
-#   scores stop improving (item 3's learning curves for text-to-flow and flow-to-video), then its goal-act row.
+#   scores stop improving (item 3's learning curves for text-to-flow and flow-to-video), then its goal-act row;
+#   issue15-curves-sft (one lane, beside it or after): its SFT twin trained the same way, then the two compared.
 # A missing demonstration set is recorded first (the same seeds 0-99, so the same episodes as every earlier row:
 # the simulators are deterministic); two-arm-lift's one set has geometry and the three extra cameras, and
 # data/demos/two-arm-lift-mv is a link to it. A recorded set is checked bitwise against its committed digest
@@ -44,7 +45,7 @@ demos() {  # TASK: record data/demos/TASK (and TASK-mv) unless present
       || echo "$0: data/demos/$1 differs from $digest (see runs/logs/demos-$1.log): rows from it are not on the same episodes"
   else mkdir -p docs/evals/demos && .venv/bin/python scripts/demos_digest.py data/demos/$1 --out $digest; fi
 }
-case $1 in issue15-sft-oracle-*|issue15-video-*|issue15-curves) : "${TASK:?$0 $1 needs TASK=two-arm-lift or TASK=transfer-cube}" ;; esac
+case $1 in issue15-sft-oracle-*|issue15-video-*|issue15-curves*) : "${TASK:?$0 $1 needs TASK=two-arm-lift or TASK=transfer-cube}" ;; esac
 case $1 in
   issue17-tal)  # DP3 with colour and its row (unless its row is committed in docs/evals), then rdt-small and its row
     demos two-arm-lift
@@ -106,6 +107,26 @@ case $1 in
       >> runs/logs/curves-$TASK.log 2>&1
     wait_for $P/$TASK-goal-act-s0-ft/train/policy/summary.json
     scripts/results15_closed_loop.sh $TASK 10 10 gact-curves ;;
+  issue15-curves-sft)  # TASK=...; item 3's SFT twin of issue15-curves: conditioner none, the same budget, held-out
+    # scoring (its PSNR) and patience, the same autoencoder; then both planners trained to their held-out best scored
+    # on 64 validation clips, flow against SFT paired per clip (ablation_rescore.py over links laid out as an
+    # ablation's runs), the table copied to docs/evals/video/curves-TASK-64clips.*
+    demos $TASK
+    MUJOCO_GL=egl HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 run \
+      --config configs/$TASK.yaml --conditioner none --set output_dir=runs/results15/video \
+      --run-dir runs/results15/curves/$TASK-sft \
+      --set train.steps=9000 --set train.eval_every=500 --set train.patience=4 --set train.per_task.autoencoder.steps=800 \
+      --set train.per_task.autoencoder.eval_every=0 --set train.per_task.autoencoder.patience=0 \
+      >> runs/logs/curves-$TASK-sft.log 2>&1
+    wait_for runs/results15/curves/$TASK/metrics.json  # the flow route of issue15-curves, scored
+    pair=runs/results15/curves-pair/$TASK
+    mkdir -p $pair/conditioner-concat $pair/conditioner-none
+    ln -sfn "$PWD/runs/results15/curves/$TASK" $pair/conditioner-concat/seed0
+    ln -sfn "$PWD/runs/results15/curves/$TASK-sft" $pair/conditioner-none/seed0
+    OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python scripts/ablation_rescore.py runs/results15/curves-pair $TASK --clips 64 \
+      --out runs/results15/curves64 >> runs/logs/curves-$TASK-rescore.log 2>&1
+    mkdir -p docs/evals/video
+    for f in md json; do cp runs/results15/curves64/$TASK.$f docs/evals/video/curves-$TASK-64clips.$f; done ;;
   issue15-video-a|issue15-video-b)  # TASK=...; both lanes at once: item 5's video ablation, 3 seeds, as two
     # ablate shards on one --out (a stage both need is made once); the lane that finishes second writes the table
     i=0; [ $1 = issue15-video-b ] && i=1
@@ -117,5 +138,5 @@ case $1 in
     mkdir -p docs/evals/video  # the table to commit (runs/ does not outlive a checkout)
     for f in md json; do cp runs/results15/video/ablation.$f docs/evals/video/ablation-$TASK-3seeds.$f; done ;;
   *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue17-tal|issue17-tc | issue15-tc-s1-a|b | issue15-tc-s1-controls |"\
-       "issue15-sft-oracle-a|b | issue15-video-a|b | issue15-curves"; exit 2 ;;
+       "issue15-sft-oracle-a|b | issue15-video-a|b | issue15-curves | issue15-curves-sft"; exit 2 ;;
 esac
