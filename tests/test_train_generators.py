@@ -277,6 +277,26 @@ def test_eval_video_scores_a_run_trained_stage_by_stage(tmp_path, run, tiny_data
     assert more.exit_code == 0, more.output
     assert (run / "metrics.json").read_bytes() == before and (tmp_path / "o" / "metrics.md").is_file()
     assert read_json(tmp_path / "o" / "metrics.json")["n_clips"] == min(3, len(PreparedDataset(tiny_data, "val")))
+    # --set sampling.*: the same models sampled otherwise; compositing where nothing moves that far keeps the
+    # observed frame everywhere (a still frame's score) and zero flow (zero flow's EPE); --split: other clips
+    common = ["eval-video", "--run", str(run), "--clips", "2", "--steps", "2", "--out", str(tmp_path / "s")]
+    still = CliRunner().invoke(main, [*common, "--set", "sampling.static_px=1e6", "--split", "train"])
+    assert still.exit_code == 0 and "(train), seed 0, 2 DDIM steps, sampling.static_px=1e6" in still.output, (
+        still.output
+    )
+    m = read_json(tmp_path / "s" / "metrics.json")["metrics"]
+    assert m["psnr"]["mean"] == pytest.approx(m["psnr_still"]["mean"], abs=1e-4), m
+    assert m["epe"]["mean"] == pytest.approx(m["epe_zero_flow"]["mean"], abs=1e-6) and m["psnr_generated"]["available"]
+    for args, says in (
+        (
+            ["--set", "data.size=32"],
+            "--set data.size=32: only these fields apply here: sampling.clips, sampling.flow_steps",
+        ),
+        (["--set", "sampling.nope=1"], "section 'sampling' has no field 'nope'; valid fields: clips, flow_steps"),
+        (["--split", "test"], "unknown split 'test'; valid splits: train, val"),
+    ):
+        bad = CliRunner().invoke(main, [*common, *args])
+        assert bad.exit_code != 0 and says in bad.output and len(bad.output.strip().splitlines()) == 1, bad.output
     empty = tmp_path / "empty"
     (empty / "train" / "autoencoder").mkdir(parents=True)
     bad = CliRunner().invoke(main, ["eval-video", "--run", str(empty)])

@@ -253,9 +253,17 @@ def eval_table(evals, labels, baseline, runs, out):
     type=click.Path(exists=True, file_okay=False),
     help="Prepared dataset (default: the one the run's video model trained on).",
 )
-@click.option("--clips", default=16, show_default=True, type=click.IntRange(1), help="Validation clips, evenly spaced.")
+@click.option("--split", default="val", show_default=True, help="Split to score (train: clips the models trained on).")
+@click.option("--clips", default=16, show_default=True, type=click.IntRange(1), help="Clips, evenly spaced.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Sampling noise seed (clip i uses seed + i).")
 @click.option("--steps", default=10, show_default=True, type=click.IntRange(1), help="DDIM steps per generated video.")
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="sampling.FIELD=VALUE",
+    help="Sample the trained models otherwise than the run does, e.g. sampling.static_px=0 (no compositing).",
+)
 @click.option(
     "--out",
     "out_dir",
@@ -263,7 +271,7 @@ def eval_table(evals, labels, baseline, runs, out):
     type=click.Path(file_okay=False),
     help="Folder for metrics.json and metrics.md (default: the run's own, replacing the scores it holds).",
 )
-def eval_video(run_dir, data_dir, clips, seed, steps, out_dir):
+def eval_video(run_dir, data_dir, split, clips, seed, steps, sets, out_dir):
     """Video metrics of a run trained stage by stage (`cogrobot train ...`), as `cogrobot run` scores its own.
 
     Plans each clip from its first frame and instruction (text-to-flow then flow-to-video, or sft),
@@ -274,6 +282,7 @@ def eval_video(run_dir, data_dir, clips, seed, steps, out_dir):
     """
     from pathlib import Path
 
+    from cogrobot.config import with_sets
     from cogrobot.core.errors import ConfigError
     from cogrobot.eval.evaluate import markdown_table, write_metrics
     from cogrobot.experiment.scoring import score_video_run
@@ -285,16 +294,24 @@ def eval_video(run_dir, data_dir, clips, seed, steps, out_dir):
     if task is None:
         raise ConfigError(f"{run_dir}: no video model (train/flow-to-video/model or train/sft/model)")
     config = run.training(task).trained_config()
+    sampling = None
+    if sets:  # the run's own sampling section, then the overrides
+        sampling = with_sets(config.model_copy(update={"sampling": run.sampling(config)}), list(sets), ("sampling",))
+        sampling = sampling.sampling
     data_dir = data_dir or run.trained_data_dir(task)
     result, _, video_task = score_video_run(
-        run, data_dir, get_registry(), clips=clips, seed=seed, steps=steps, eval_config=config.eval
-    )
+        run, data_dir, get_registry(), clips=clips, seed=seed, steps=steps, sampling=sampling,
+        eval_config=config.eval, split=split,
+    )  # fmt: skip
     json_path, table_path = run.metrics_file, run.metrics_table
     if out_dir:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         json_path, table_path = Path(out_dir) / json_path.name, Path(out_dir) / table_path.name
     path = write_metrics(result, json_path, table_path)
-    click.echo(f"{video_task}: {len(result['clips'])} clips of {data_dir} (val), seed {seed}, {steps} DDIM steps")
+    how = "".join(f", {item}" for item in sets)
+    click.echo(
+        f"{video_task}: {len(result['clips'])} clips of {data_dir} ({split}), seed {seed}, {steps} DDIM steps{how}"
+    )
     click.echo(markdown_table(result), nl=False)
     click.echo(f"wrote {path} and {table_path.name}")
 

@@ -17,6 +17,7 @@ from cogrobot.config.run import (
     apply_overrides,
     load_config,
     resolve,
+    with_sets,
 )
 from cogrobot.config.train import TASKS, TrainConfig
 
@@ -39,4 +40,5 @@ __all__ = [
     "parse_set",
     "read_yaml",
     "resolve",
+    "with_sets",
 ]

@@ -208,6 +208,18 @@ def load_config(path: str | Path | None = None, types: dict[str, str] | None = N
     return _validate(data, str(src), sets)
 
 
+def with_sets(config: RunConfig, sets: list[str], sections: tuple[str, ...] | None = None) -> RunConfig:
+    """``config`` with the ``--set KEY.PATH=VALUE`` overrides of ``sets`` applied and validated as
+    :func:`load_config` does; ``sections``: the only top-level keys they may name (e.g. ``("sampling",)`` for a
+    command that samples trained models, where any other field would change nothing)."""
+    for item in sets:
+        head = parse_set(item)[0][0]
+        if sections is not None and head not in sections:
+            fields = choices(f"{sec}.{f}" for sec in sections for f in _section_model(sec).model_fields)
+            raise ConfigError(f"--set {item}: only these fields apply here: {fields}")
+    return _validate(apply_sets(config.model_dump(mode="json"), sets), "--set", sets)
+
+
 def resolve(config: RunConfig, registry) -> RunConfig:
     """Validate every slot against its plugin's Config and fill in all defaults (idempotent)."""
     updates = {}
@@ -218,4 +230,4 @@ def resolve(config: RunConfig, registry) -> RunConfig:
     return config.model_copy(update=updates)
 
 
-__all__ = ["SLOTS", "ComponentSpec", "RunConfig", "apply_overrides", "load_config", "resolve"]
+__all__ = ["SLOTS", "ComponentSpec", "RunConfig", "apply_overrides", "load_config", "resolve", "with_sets"]

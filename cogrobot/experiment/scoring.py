@@ -92,8 +92,10 @@ def score_video_run(
     eval_config=None,
     keep_samples: int = 0,
     assembler=None,
+    split: str = "val",
 ) -> tuple[dict, dict, str]:
-    """Generate ``clips`` evenly spaced validation clips of ``data_dir`` with ``run``'s models; score them.
+    """Generate ``clips`` evenly spaced clips of ``data_dir``'s ``split`` (the validation clips) with ``run``'s
+    models; score them.
 
     Clip i is planned with noise seed ``seed + i``, sampled as ``sampling`` (a SamplingConfig; default the
     run's, see :meth:`RunDir.sampling`) with ``steps`` DDIM steps if given. With flow-guided compositing
@@ -107,9 +109,9 @@ def score_video_run(
     from cogrobot.control.planner import planner_of
     from cogrobot.eval.evaluate import VideoEvaluator
 
-    val = PreparedDataset(data_dir, "val")
+    val = PreparedDataset(data_dir, split)
     if len(val) == 0:
-        raise DataError(f"{data_dir}: the validation split has no clips; raise data.val_fraction or add episodes")
+        raise DataError(f"{data_dir}: the {split} split has no clips; raise data.val_fraction or add episodes")
     models = run.load_video_models(registry, assembler=assembler)
     if models.video is None:
         raise ConfigError(f"{run.root}: no video model (train/flow-to-video or train/sft) to score")
