@@ -91,7 +91,8 @@ def main() -> None:
     over = [(chosen[r.name], twins["conditioner-none", r.name]) for r in runs]
     own_over = [(twins["conditioner-concat", r.name], twins["conditioner-none", r.name]) for r in runs]
     summary["over_seeds"] = {"chosen": paired_over_seeds(over, "psnr"), "own": paired_over_seeds(own_over, "psnr")}
-    lines.append(f"| {len(runs)} seeds | {fmt(summary['over_seeds']['chosen'])} | {fmt(summary['over_seeds']['own'])} |")
+    both = summary["over_seeds"]
+    lines.append(f"| {len(runs)} seeds | {fmt(both['chosen'])} | {fmt(both['own'])} |")
     write_json(args.out / f"{args.task}-static-px.json", summary)
     write_text(args.out / f"{args.task}-static-px.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
