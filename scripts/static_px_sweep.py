@@ -7,7 +7,8 @@ For every flow-guided run of a video ablation (``ABLATION/TASK/conditioner-conca
 over the runs is chosen. The chosen one is then scored on ``--clips`` validation clips of every run and set against
 the SFT twins' scores on the same clips, from a rescore of the ablation (``scripts/ablation_rescore.py``'s
 ``--out``, whose SFT runs scored the same clips with the same noise seeds): flow - SFT per seed and over the seeds
-(the per-clip difference averaged over them), beside the same for the ablation's own threshold. Writes
+(the per-clip difference averaged over them), beside the same for the ablation's own threshold, and by quartile of
+the clips' motion (ablation_rescore.py's breakdown). Writes
 ``OUT/TASK-static-px.md`` and ``.json``; a scoring already in OUT is not done again.
 
     python scripts/static_px_sweep.py runs/results15/video transfer-cube --rescored runs/results15/video64 \\
@@ -23,6 +24,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from ablation_rescore import motion_quartiles, motion_table  # this folder's: where a lead comes from, by motion
 
 from cogrobot.eval.evaluate import paired, paired_over_seeds
 from cogrobot.io import write_json, write_text
@@ -93,6 +95,10 @@ def main() -> None:
     summary["over_seeds"] = {"chosen": paired_over_seeds(over, "psnr"), "own": paired_over_seeds(own_over, "psnr")}
     both = summary["over_seeds"]
     lines.append(f"| {len(runs)} seeds | {fmt(both['chosen'])} | {fmt(both['own'])} |")
+    summary["by_motion"] = motion_quartiles(over)  # the chosen threshold's flow - SFT, by the clips' motion
+    lines.append(
+        motion_table(summary["by_motion"]).replace("flow - SFT PSNR", f"At static_px {best:g}, flow - SFT PSNR")
+    )
     write_json(args.out / f"{args.task}-static-px.json", summary)
     write_text(args.out / f"{args.task}-static-px.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
