@@ -14,7 +14,9 @@
 #   ...-s0-augment, the control flow-realft's recipe plus policy.goal_augment; flow-planner-flow: the planner-goal
 #   fine-tune that also sees the predicted flow (policy.goal_flow channels), ...-s0-planner-flow;
 #   flow-planner-replan8: the planner-goal policy replanning every 8 steps; act-ft: ACT continued (...-act-sSEED-ft,
-#   the control of goal-act); gact-oracle, gact-flow, gact-sft: goal-act (ACT with a goal image, fine-tuned from
+#   the control of goal-act); gact-flow-px: gact-flow with the compositing threshold chosen on training clips
+#   (session 19, scripts/static_px_sweep.py: transfer-cube 0.5 px, two-arm-lift 0.25; cogrobot eval --static-px);
+#   gact-oracle, gact-flow, gact-sft: goal-act (ACT with a goal image, fine-tuned from
 #   ACT: ...-goal-act-sSEED-ft) with oracle goals, goals from the flow route, goals from the SFT twin; gact-exact:
 #   goal-act with goals from the exact-flow route, text-to-flow and flow-to-video trained on the simulator's exact
 #   flow, runs/results15/exact-t2f/TASK; gact-curves: goal-act with goals from the flow route trained until its
@@ -52,6 +54,8 @@ for row in $rows; do
     gact-exact) args="--policy $P/$t-goal-act-$s-ft --planner runs/results15/exact-t2f/$t --replan-every 16" ;;
     gact-curves) args="--policy $P/$t-goal-act-$s-ft --planner runs/results15/curves/$t --replan-every 16" ;;
     gact-sft) args="--policy $P/$t-goal-act-$s-ft --planner $V/conditioner-none/seed0 --replan-every 16" ;;
+    gact-flow-px) case $t in transfer-cube) px=0.5 ;; two-arm-lift) px=0.25 ;; *) echo "gact-flow-px: no chosen threshold for $t"; exit 2 ;; esac
+      args="--policy $P/$t-goal-act-$s-ft --planner $V/conditioner-concat/seed0 --replan-every 16 --static-px $px" ;;
     flow) args="--policy $P/$t-goal-diffusion-$s --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
     sft) args="--policy $P/$t-goal-diffusion-$s --planner $V/conditioner-none/seed0 --replan-every 16" ;;
     oracle) args="--policy $P/$t-goal-diffusion-$s --planner oracle --replan-every 16" ;;
@@ -63,7 +67,7 @@ for row in $rows; do
     flow-augment) args="--policy $P/$t-goal-diffusion-$s-augment --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
     flow-planner-flow) args="--policy $P/$t-goal-diffusion-$s-planner-flow --planner $V/conditioner-concat/seed0 --replan-every 16" ;;
     flow-planner-replan8) args="--policy $P/$t-goal-diffusion-$s-planner --planner $V/conditioner-concat/seed0 --replan-every 8" ;;
-    *) echo "unknown row $row (dp dp3 dp3-color rdt act act-ft gact-oracle gact-flow gact-exact gact-curves gact-sft flow sft oracle flow-planner flow-realft sft-planner flow-goal8 flow-replan8 flow-augment flow-planner-flow flow-planner-replan8)"; exit 2 ;;
+    *) echo "unknown row $row (dp dp3 dp3-color rdt act act-ft gact-oracle gact-flow gact-flow-px gact-exact gact-curves gact-sft flow sft oracle flow-planner flow-realft sft-planner flow-goal8 flow-replan8 flow-augment flow-planner-flow flow-planner-replan8)"; exit 2 ;;
   esac
   if [ -f $O/$row/eval.json ]; then echo "$O/$row: done"; else
     /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 eval $sim $args --seeds $seeds --runs $runs \
@@ -72,9 +76,9 @@ for row in $rows; do
   mkdir -p docs/evals/$(basename $O) && cp $O/$row/eval.json docs/evals/$(basename $O)/$row.json
 done
 labels=(); evals=()
-for row in dp dp3 dp3-color rdt act act-ft gact-flow gact-exact gact-curves gact-sft gact-oracle flow flow-planner flow-planner-flow flow-planner-replan8 flow-realft flow-augment flow-goal8 flow-replan8 sft sft-planner oracle; do
+for row in dp dp3 dp3-color rdt act act-ft gact-flow gact-flow-px gact-exact gact-curves gact-sft gact-oracle flow flow-planner flow-planner-flow flow-planner-replan8 flow-realft flow-augment flow-goal8 flow-replan8 sft sft-planner oracle; do
   [ -f $O/$row/eval.json ] || continue
-  case $row in dp) l=DP;; dp3) l="DP3 (point cloud)";; dp3-color) l="DP3 (point cloud w/ colour)";; rdt) l="RDT-style (multi-view)";; act) l="ACT (temporal ensembling)";; act-ft) l="ACT, continued as long as goal-act";; gact-flow) l="CogRobot with goal-act (flow route)";; gact-exact) l="goal-act, exact-flow route";; gact-curves) l="CogRobot, planner trained to its held-out best";; gact-sft) l="goal-act, SFT goals";; gact-oracle) l="goal-act, oracle goals";; flow) l="CogRobot (flow route)";; flow-planner) l="CogRobot, policy trained on planner goals";; flow-realft) l="CogRobot, policy trained as long on real goals";; sft-planner) l="SFT goals, policy trained on SFT goals";; flow-goal8) l="CogRobot, goal = predicted frame 8";; flow-replan8) l="CogRobot, replan every 8";; flow-augment) l="CogRobot, policy trained as long on augmented real goals";; flow-planner-flow) l="CogRobot, planner-goal policy that sees the predicted flow";; flow-planner-replan8) l="CogRobot, planner-goal policy, replan every 8";; sft) l="SFT goals";; oracle) l="oracle goals";; esac
+  case $row in dp) l=DP;; dp3) l="DP3 (point cloud)";; dp3-color) l="DP3 (point cloud w/ colour)";; rdt) l="RDT-style (multi-view)";; act) l="ACT (temporal ensembling)";; act-ft) l="ACT, continued as long as goal-act";; gact-flow) l="CogRobot with goal-act (flow route)";; gact-flow-px) l="CogRobot, compositing threshold chosen on training clips";; gact-exact) l="goal-act, exact-flow route";; gact-curves) l="CogRobot, planner trained to its held-out best";; gact-sft) l="goal-act, SFT goals";; gact-oracle) l="goal-act, oracle goals";; flow) l="CogRobot (flow route)";; flow-planner) l="CogRobot, policy trained on planner goals";; flow-realft) l="CogRobot, policy trained as long on real goals";; sft-planner) l="SFT goals, policy trained on SFT goals";; flow-goal8) l="CogRobot, goal = predicted frame 8";; flow-replan8) l="CogRobot, replan every 8";; flow-augment) l="CogRobot, policy trained as long on augmented real goals";; flow-planner-flow) l="CogRobot, planner-goal policy that sees the predicted flow";; flow-planner-replan8) l="CogRobot, planner-goal policy, replan every 8";; sft) l="SFT goals";; oracle) l="oracle goals";; esac
   labels+=(--label "$l"); evals+=($O/$row)
 done
 # the paired table against BASELINE where its row has run (a checkout may hold only some rows), else rates alone

@@ -354,7 +354,10 @@ def test_goal_act_trains_from_an_act_run_and_evaluates_with_oracle_goals(episode
     ev += ["--max-steps", "4", "--set", "image_size=32", "--animations", "0"]
     result = CliRunner().invoke(main, ev)
     assert result.exit_code != 0 and "policy 'goal-act' is goal-conditioned: give --planner" in result.output
-    result = CliRunner().invoke(main, [*ev, "--planner", "oracle", "--out", str(tmp_path / "eval")])
+    result = CliRunner().invoke(
+        main, [*ev, "--planner", "oracle", "--out", str(tmp_path / "eval"), "--static-px", "0.5"]
+    )
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "eval" / "eval.json").read_text())
     assert summary["policy_type"] == "goal-act" and summary["episodes_detail"][0]["steps"] == 4, summary
+    assert summary["static_px"] == 0.5  # recorded (a video planner composites with it; the oracle has no flow)

@@ -323,6 +323,12 @@ def test_flow_guided_compositing_in_the_planner(run, tiny_data):
     assert (plain.static_flow(raw.flow_video) == raw.flow_video).all()  # no compositing: the flow as it is
     sft = RunDir(run).load_video_models(get_registry(), video_model="sft")
     assert planner_of(sft, sampling=SamplingConfig(static_px=1.0)).static_px == 0.0  # no flow: plans as it is
+    # cogrobot eval --static-px: a video planner's threshold instead of its run's; the rest of its sampling stays
+    from cogrobot.control.planner import load_planner
+
+    own = load_planner(str(run), get_registry())
+    other = load_planner(str(run), get_registry(), static_px=0.7)
+    assert other.static_px == 0.7 != own.static_px == models.sampling.static_px and other.flow_steps == own.flow_steps
 
 
 def test_a_bad_sampling_section_in_a_run_config_is_one_line(tmp_path):

@@ -65,6 +65,13 @@ def _ensemble_choice(value: str | None) -> float | str:
     help="Control steps between predicted frames (the clips' data.interval); sets oracle goals.",
 )
 @click.option("--sample-steps", default=10, show_default=True, type=click.IntRange(1), help="DDIM steps per plan.")
+@click.option(
+    "--static-px",
+    default=None,
+    type=click.FloatRange(min=0),
+    help="Flow-guided compositing threshold of a video planner, in px (0: none) [default: the planner run's "
+    "sampling.static_px].",
+)
 @click.option("--animations", default=2, show_default=True, type=click.IntRange(0), help="Rollouts to animate.")
 @click.option(
     "--first-env-seed",
@@ -117,6 +124,7 @@ def eval_cmd(
     goal_frame,
     frame_interval,
     sample_steps,
+    static_px,
     animations,
     first_env_seed,
     sets,
@@ -158,6 +166,7 @@ def eval_cmd(
         workers=min(workers or default_workers(), seeds * runs),
         threads=threads,
         temporal_ensemble=temporal_ensemble,
+        static_px=static_px,
     )
     click.echo(
         json.dumps(

@@ -78,6 +78,8 @@ class EvalSpec:
     temporal_ensemble: float | str = "policy"
     # the DiT's compile mode for every plan of the evaluation (cogrobot.runtime.COMPILE_MODES; see planned_compile)
     compile: str = "auto"
+    # a video planner's flow-guided compositing threshold (px) instead of its run's sampling.static_px (None: the run's)
+    static_px: float | None = None
 
     def planned_compile(self, cfg: ClosedLoopConfig, policy) -> str:
         """``on`` or ``off`` for all of the evaluation ``cfg`` of ``policy``: decided once from the most plans it can
@@ -125,7 +127,11 @@ class EvalSpec:
         plan = None
         if policy.uses_goal:
             plan = load_planner(
-                self.planner_spec, registry, steps=self.sample_steps, frame_interval=self.frame_interval
+                self.planner_spec,
+                registry,
+                steps=self.sample_steps,
+                frame_interval=self.frame_interval,
+                static_px=self.static_px,
             )
         sim = registry.build("simulator", self.sim_name, self.sim_params_for(policy, registry))
         if policy.uses_point_cloud and not sim.has_geometry:

@@ -286,26 +286,37 @@ class OraclePlanner(Planner):
 
 
 def load_planner(
-    spec: str | None, registry, *, steps: int = 10, frame_interval: int = 2, device: str = "cpu"
+    spec: str | None,
+    registry,
+    *,
+    steps: int = 10,
+    frame_interval: int = 2,
+    device: str = "cpu",
+    static_px: float | None = None,
 ) -> Planner | None:
-    """``None``/``"none"``: no planner; ``"oracle"``: expert goals; else a video run directory's models."""
+    """``None``/``"none"``: no planner; ``"oracle"``: expert goals; else a video run directory's models
+    (``static_px``: see :func:`video_planner`)."""
     if spec in (None, "", "none"):
         return None
     if spec == "oracle":
         return OraclePlanner(frames=17, frame_interval=frame_interval)
-    return video_planner(spec, registry, steps=steps, device=device)[0]
+    return video_planner(spec, registry, steps=steps, device=device, static_px=static_px)[0]
 
 
-def video_planner(run, registry, *, steps: int = 10, device: str = "cpu") -> tuple[VideoPlanner, VideoModels]:
+def video_planner(
+    run, registry, *, steps: int = 10, device: str = "cpu", static_px: float | None = None
+) -> tuple[VideoPlanner, VideoModels]:
     """The :class:`VideoPlanner` of video run directory ``run`` and the models it was made of.
 
     ``steps`` DDIM steps for the video generator; text-to-flow's steps and flow-guided compositing
-    come from the run's ``sampling`` section (see :func:`planner_of`, :meth:`RunDir.sampling`).
+    come from the run's ``sampling`` section (see :func:`planner_of`, :meth:`RunDir.sampling`), the compositing
+    threshold from ``static_px`` instead when given (an SFT run still plans without compositing).
     """
     models = RunDir(run).load_video_models(registry, device=device)
     if models.video is None:
         raise ConfigError(f"{run}: no trained video model (flow-to-video or sft) to plan with")
-    return planner_of(models, steps=steps, device=device), models
+    sampling = None if static_px is None else models.sampling.model_copy(update={"static_px": float(static_px)})
+    return planner_of(models, steps=steps, device=device, sampling=sampling), models
 
 
 def planner_of(models: VideoModels, *, steps: int | None = None, device: str = "cpu", sampling=None) -> VideoPlanner:

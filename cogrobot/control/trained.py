@@ -27,6 +27,7 @@ def evaluate_trained(
     threads: int = 1,
     progress: bool = True,
     temporal_ensemble: float | str = "policy",
+    static_px: float | None = None,
 ) -> tuple[dict, Path]:
     """``cogrobot eval``: a trained policy (with its planner) closed loop in simulator ``sim_name``.
 
@@ -39,6 +40,8 @@ def evaluate_trained(
     (:func:`cogrobot.policy.control.controller_for`); eval.json records the m used (null: receding horizon), and
     ``compile``, the DiT's compile mode for all of the plans (:meth:`EvalSpec.planned_compile`), with
     ``compile_failed`` (why Inductor failed in this process or a worker, the plans then eager; null: it did not).
+    ``static_px``: a video planner's compositing threshold instead of its run's ``sampling.static_px``; eval.json
+    records it (null: the run's own).
     """
     from cogrobot.policy.control import ensemble_setting
     from cogrobot.rundir import RunDir
@@ -46,8 +49,9 @@ def evaluate_trained(
     if workers > 1:
         start_server()  # its imports run while this process loads the policy
     spec = EvalSpec(
-        sim_name, dict(sim_params), str(policy_path), planner_spec, sample_steps, frame_interval, temporal_ensemble
-    )
+        sim_name, dict(sim_params), str(policy_path), planner_spec, sample_steps, frame_interval, temporal_ensemble,
+        static_px=static_px,
+    )  # fmt: skip
     policy = spec.load_policy(registry)  # fails here, before any worker starts, on a bad path or missing planner
     ensemble = ensemble_setting(policy, temporal_ensemble)  # and on a bad temporal-ensembling value
     spec = replace(spec, compile=spec.planned_compile(cfg, policy))  # one mode for every plan, in every worker
@@ -69,7 +73,7 @@ def evaluate_trained(
         policy=str(policy_path), planner=label, policy_type=kind, simulator=sim_name, task=task, workers=workers
     )
     summary.update(replan_every=cfg.replan_every, goal_frame=cfg.goal_frame, max_steps=cfg.max_steps)
-    summary.update(temporal_ensemble=ensemble, compile=spec.compile)
+    summary.update(temporal_ensemble=ensemble, compile=spec.compile, static_px=static_px)
     write_json(out / "eval.json", summary)
     return summary, out
 
