@@ -103,6 +103,23 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
     write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
 
 
+def read_jsonl(path: str | os.PathLike) -> tuple[list[dict], int]:
+    """The JSON objects of a JSON-lines file, one per line, and the count of lines that are not JSON (a line cut
+    off by a kill, or being written now); blank lines and other JSON values are skipped."""
+    records, bad = [], 0
+    for line in Path(path).read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            bad += 1
+            continue
+        if isinstance(rec, dict):
+            records.append(rec)
+    return records, bad
+
+
 def read_json(path: str | os.PathLike, missing: str | None = None) -> Any:
     """Parse a JSON file; a one-line DataError naming it when it is absent (``missing`` says why) or corrupt."""
     from cogrobot.core.errors import DataError

@@ -29,6 +29,14 @@ from cogrobot.experiment.ablate import COLUMNS, aggregate, markdown, over_seeds
 from cogrobot.io import write_json, write_text
 
 
+def eval_video(run: Path, out: Path, *options: str) -> dict:
+    """``cogrobot eval-video --run RUN --out OUT OPTIONS`` (one torch thread) unless OUT holds its scores; them."""
+    if not (out / "metrics.json").is_file():
+        cmd = [str(Path(sys.executable).parent / "cogrobot"), "--threads", "1", "eval-video", "--run", str(run)]
+        subprocess.run([*cmd, *options, "--out", str(out)], check=True)
+    return json.loads((out / "metrics.json").read_text())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("ablation", type=Path, help="the ablation's --out")
@@ -44,19 +52,7 @@ def main() -> None:
     for variant in variants:
         for seed in seeds:
             run, out = args.ablation / args.task / variant / seed, args.out / args.task / variant / seed
-            if not (out / "metrics.json").is_file():
-                cmd = [
-                    str(Path(sys.executable).parent / "cogrobot"),
-                    "--threads",
-                    "1",
-                    "eval-video",
-                    "--run",
-                    str(run),
-                    "--clips",
-                    str(args.clips),
-                ]
-                subprocess.run([*cmd, "--out", str(out)], check=True)
-            result = json.loads((out / "metrics.json").read_text())
+            result = eval_video(run, out, "--clips", str(args.clips))
             results[variant, seed] = result
             m = result["metrics"]
             values = {k: m[k]["mean"] if m.get(k, {}).get("available") else None for k, _ in COLUMNS}

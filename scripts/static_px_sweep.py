@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
-from ablation_rescore import motion_quartiles, motion_table  # this folder's: where a lead comes from, by motion
+from ablation_rescore import eval_video, motion_quartiles, motion_table  # this folder's
 
 from cogrobot.eval.evaluate import paired, paired_over_seeds
 from cogrobot.io import write_json, write_text
@@ -32,11 +31,7 @@ from cogrobot.io import write_json, write_text
 
 def score(run: Path, out: Path, split: str, clips: int, px: float) -> dict:
     """``eval-video`` of ``run`` at threshold ``px`` into ``out`` (kept: a second call reads it)."""
-    if not (out / "metrics.json").is_file():
-        cmd = [str(Path(sys.executable).parent / "cogrobot"), "--threads", "1", "eval-video", "--run", str(run)]
-        cmd += ["--split", split, "--clips", str(clips), "--set", f"sampling.static_px={px}", "--out", str(out)]
-        subprocess.run(cmd, check=True)
-    return json.loads((out / "metrics.json").read_text())
+    return eval_video(run, out, "--split", split, "--clips", str(clips), "--set", f"sampling.static_px={px}")
 
 
 def fmt(d: dict | None) -> str:

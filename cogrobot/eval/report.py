@@ -15,7 +15,6 @@ import base64
 import datetime as dt
 import html
 import io
-import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ from typing import Any
 
 from cogrobot.eval.animate import Animation, side_by_side
 from cogrobot.eval.evaluate import PER_CLIP, baseline_sentences, table_rows
-from cogrobot.io import write_text
+from cogrobot.io import read_jsonl, write_text
 from cogrobot.media import gif_bytes
 
 SAMPLE_LABELS = ("ground truth", "ground-truth flow", "generated flow", "predicted video")
@@ -71,16 +70,9 @@ def read_logs(
         path = Path(item)
         files = sorted(path.rglob("*.jsonl")) if path.is_dir() else [path]
         for f in files:
-            for line in f.read_text().splitlines():
-                if not line.strip():
-                    continue
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
-                    bad += 1
-                    continue
-                if isinstance(rec, dict):
-                    records.append((label, rec))
+            found, skipped = read_jsonl(f)
+            records += [(label, rec) for rec in found]
+            bad += skipped
     curves: dict[str, list[tuple[float, float]]] = {}
     for label, rec in records:
         step, loss = rec.get("step"), rec.get("loss")

@@ -9,30 +9,22 @@ mean training loss of each evaluation's interval from ``log.jsonl``, for every t
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 from cogrobot.core.errors import DataError
-from cogrobot.io import read_json
+from cogrobot.io import read_json, read_jsonl
 from cogrobot.rundir import TrainDir
 from cogrobot.train.state import STEP_RE, latest, training_finished, walk_folders
 
 
 def _records(path: Path) -> list[dict]:
-    """The JSON records of a ``.jsonl`` file; a half-written last line (a training writing it now) is skipped."""
+    """The records with a step of a ``.jsonl`` file; a half-written last line (a training writing it now) is
+    skipped."""
     if not path.is_file():
         return []
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(rec, dict) and isinstance(rec.get("step"), int):
-            out.append(rec)
-    return out
+    return [rec for rec in read_jsonl(path)[0] if isinstance(rec.get("step"), int)]
 
 
 def curve(train_dir: str | Path) -> dict[str, Any]:
@@ -94,11 +86,9 @@ def _shown(path: Path) -> Path:
 
 
 def _cell(value) -> str:
-    if isinstance(value, bool) or value is None:
-        return "" if value is None else str(value)
-    if isinstance(value, float):
-        return f"{value:.4g}"
-    return str(value)
+    if value is None:
+        return ""
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
 def markdown(c: dict[str, Any]) -> str:

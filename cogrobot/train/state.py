@@ -296,15 +296,15 @@ def prune_trainings(
 
     if keep < 1:
         raise ValueError(f"keep {keep}: a training keeps at least its newest checkpoint (1 or more)")
-    found: dict[Path, Path] = {}  # resolved -> as found (a root given twice, or through a link, counts once)
-    caches: dict[Path, Path] = {}  # a run's own latent cache (<run>/train/latents, no autoencoder of its own)
+    found: list[Path] = []  # each once: walk_folders yields a folder reached twice (a root given twice) once
+    caches: list[Path] = []  # a run's own latent cache (<run>/train/latents, no autoencoder of its own)
     for here in walk_folders(roots):
         if here.parent.name == "train" and ((here / "checkpoints").is_dir() or (here / "latents").is_dir()):
-            found.setdefault(here.resolve(), here)
+            found.append(here)
         elif latents and here.name == "latents" and here.parent.name == "train":
-            caches.setdefault(here.resolve(), here)
-    plans = [(cache, True, [cache]) for cache in sorted(caches.values())]  # (folder, finished, what goes)
-    for root in sorted(found.values()):
+            caches.append(here)
+    plans = [(cache, True, [cache]) for cache in sorted(caches)]  # (folder, finished, what goes)
+    for root in sorted(found):
         train_dir = TrainDir(root)
         finished = training_finished(train_dir)
         removed = list_checkpoints(train_dir.checkpoints)[:-keep] if finished else []
