@@ -127,6 +127,12 @@ case $1 in
       --out runs/results15/curves64 >> runs/logs/curves-$TASK-rescore.log 2>&1
     mkdir -p docs/evals/video
     for f in md json; do cp runs/results15/curves64/$TASK.$f docs/evals/video/curves-$TASK-64clips.$f; done ;;
+  issue15-tal-20seeds)  # two-arm-lift's seed-0 near miss (goal-act retrained, session 18: +10.0 [-0.7, +20.7] to DP
+    # on 10 x 10) measured on twice the simulator seeds: DP retrained by session 8's recipe (its model is gone), then
+    # DP and the retrained CogRobot on 20 seeds x 10 runs (seeds 0-9 are the 10 x 10 protocol's own episodes)
+    demos two-arm-lift
+    STEPS=6000 scripts/results15_policy.sh diffusion-policy two-arm-lift 0
+    scripts/results15_closed_loop.sh two-arm-lift 20 10 dp gact-flow ;;
   issue15-video-a|issue15-video-b)  # TASK=...; both lanes at once: item 5's video ablation, 3 seeds, as two
     # ablate shards on one --out (a stage both need is made once); the lane that finishes second writes the table
     i=0; [ $1 = issue15-video-b ] && i=1
@@ -138,5 +144,5 @@ case $1 in
     mkdir -p docs/evals/video  # the table to commit (runs/ does not outlive a checkout)
     for f in md json; do cp runs/results15/video/ablation.$f docs/evals/video/ablation-$TASK-3seeds.$f; done ;;
   *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue17-tal|issue17-tc | issue15-tc-s1-a|b | issue15-tc-s1-controls |"\
-       "issue15-sft-oracle-a|b | issue15-video-a|b | issue15-curves | issue15-curves-sft"; exit 2 ;;
+       "issue15-sft-oracle-a|b | issue15-video-a|b | issue15-curves | issue15-curves-sft | issue15-tal-20seeds"; exit 2 ;;
 esac
