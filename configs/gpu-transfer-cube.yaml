@@ -26,4 +26,4 @@ train:
   num_workers: 4
   progress: false
   per_task: {autoencoder: {steps: 500}}
-sampling: {clips: 16, steps: 10, flow_steps: 1, static_px: 1.5, report_samples: 4}   # as the embedded default
+sampling: {clips: 16, steps: 10, flow_steps: 1, static_px: 1.5, report_samples: 4}   # the CPU configs' threshold

@@ -16,4 +16,4 @@ train:
   log_every: 25
   checkpoint_every: 250
   per_task: {autoencoder: {steps: 800}}
-sampling: {clips: 16, steps: 10, flow_steps: 1, static_px: 1.5, report_samples: 4}   # as the embedded default (docs/results.md, session 5)
+sampling: {clips: 16, steps: 10, flow_steps: 1, static_px: 1.5, report_samples: 4}   # session 5's threshold, what the closed-loop rows plan at (docs/results.md)

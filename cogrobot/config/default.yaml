@@ -24,6 +24,6 @@ train:
   per_task: {autoencoder: {steps: 600}}       # only when autoencoder_path is null: the format-2 autoencoder
 # every validation clip (the 2 held-out demos give 35; at most 48 are scored); text-to-flow sampled in
 # one step (its x0 prediction: the posterior mean, which the flow metrics reward); flow-guided
-# compositing: pixels the predicted flow moves < 1.5 px show the observed frame (docs/evaluation.md).
-# Chosen on a seed-0 run, confirmed on seed 1 (docs/results.md, sessions 5 and 9).
-sampling: {clips: 48, steps: 10, flow_steps: 1, static_px: 1.5, report_samples: 4}
+# compositing: pixels the predicted flow moves < 0.5 px show the observed frame (docs/evaluation.md),
+# the best of 0.25-1.5 px on 32 clips of the train split (docs/results.md, session 20; 1.5 px before).
+sampling: {clips: 48, steps: 10, flow_steps: 1, static_px: 0.5, report_samples: 4}
