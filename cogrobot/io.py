@@ -103,6 +103,22 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
     write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
 
 
+def append_jsonl(path: str | os.PathLike, record: dict, sync: bool = False) -> None:
+    """Append ``record`` as one JSON line to ``path`` (made if absent). A last line cut off by a kill is ended
+    first, so it stays one bad line (:func:`read_jsonl` counts it) instead of joining this one. ``sync``: fsync
+    the line, for a record that must outlive a crash of the machine (a resumable evaluation's episodes)."""
+    line = json.dumps(record, default=str) + "\n"
+    with open(path, "a+b") as f:
+        if f.tell() > 0:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                line = "\n" + line
+        f.write(line.encode())
+        if sync:
+            f.flush()
+            os.fsync(f.fileno())
+
+
 def read_jsonl(path: str | os.PathLike) -> tuple[list[dict], int]:
     """The JSON objects of a JSON-lines file, one per line, and the count of lines that are not JSON (a line cut
     off by a kill, or being written now); blank lines and other JSON values are skipped."""

@@ -39,7 +39,7 @@ from typing import Any
 from cogrobot import __version__, runtime
 from cogrobot.config import TASKS, RunConfig, load_config
 from cogrobot.core.errors import ConfigError, DataError
-from cogrobot.io import read_json, write_json, write_text
+from cogrobot.io import append_jsonl, read_json, write_json, write_text
 
 #: Training tasks whose model is a video model, in the order ``auto`` prefers them.
 VIDEO_TASKS = ("flow-to-video", "sft")
@@ -218,9 +218,7 @@ class RunDir:
 
     def event(self, **record: Any) -> None:
         """Append one JSON line to the run's log.jsonl."""
-        record = {"time": round(time.time(), 3), **record}
-        with open(self.log_file, "a") as f:
-            f.write(json.dumps(record, default=str) + "\n")
+        append_jsonl(self.log_file, {"time": round(time.time(), 3), **record})
 
     # ------------------------------------------------------------------ what a run trained
     def trained_data_dir(self, task: str) -> str:

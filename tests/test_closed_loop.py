@@ -405,3 +405,68 @@ def test_a_worker_that_cannot_start_stops_the_evaluation_and_early_stops_end_the
     assert first.success and 0 <= index < 4
     episodes.close()  # what Ctrl-C in the consumer does too: the workers are terminated, none is left behind
     assert not multiprocessing.active_children()
+
+
+def test_a_killed_evaluation_resumes_from_its_journal_with_the_uninterrupted_results(tmp_path, monkeypatch):
+    """``cogrobot eval`` journals each finished episode (OUT/episodes.jsonl); run again after a kill it runs only
+    the rest (and the animated ones, whose frames the journal does not keep), in this process or in workers, and
+    writes the eval.json an uninterrupted evaluation writes. A journal of other weights or settings is refused."""
+    from closed_loop_plugins import PushLine
+
+    from cogrobot import checkpoint
+    from cogrobot.control.trained import evaluate_trained
+    from cogrobot.core.errors import ConfigError
+
+    registry = _registry()
+    checkpoint.save(registry.build("policy", "push-forward"), tmp_path / "policy")
+    cfg = ClosedLoopConfig(seeds=3, runs=2, max_steps=12, animations=1, first_env_seed=0)
+
+    def run(out, workers=1, config=cfg):
+        return evaluate_trained(registry, "push-line", {}, tmp_path / "policy", None, config, out, workers=workers,
+                                progress=False)[0]  # fmt: skip
+
+    whole = run(tmp_path / "whole")
+    assert not (tmp_path / "whole" / "episodes.jsonl").exists(), "removed once eval.json holds every episode"
+    resets, reset = [], PushLine.reset
+
+    def killed_at(stop):
+        def fake(self, seed):
+            if seed == stop:
+                raise KeyboardInterrupt  # a kill between two episodes
+            resets.append(seed)
+            return reset(self, seed)
+
+        return fake
+
+    for workers in (1, 2):
+        out = tmp_path / f"killed-w{workers}"
+        monkeypatch.setattr(PushLine, "reset", killed_at(1001))  # the 4th episode: 0, 1, 1000 are done
+        with pytest.raises(KeyboardInterrupt):
+            run(out)
+        assert not (out / "eval.json").exists() and len((out / "episodes.jsonl").read_text().splitlines()) == 4
+        with open(out / "episodes.jsonl", "a") as f:
+            f.write('{"seed": 2, "ru')  # a line cut off by the kill
+        monkeypatch.setattr(PushLine, "reset", killed_at(None))
+        resets.clear()
+        resumed = run(out, workers)
+        if workers == 1:  # (a worker's resets are in its own process)
+            assert resets == [0, 1001, 2000, 2001], "the animated episode and the three not done, nothing else"
+        for key in ("episodes_detail", "per_seed", "successes", "failures", "animations"):
+            assert resumed[key] == whole[key], key
+        assert not (out / "episodes.jsonl").exists()
+    # another evaluation's journal: refused, not mixed in
+    monkeypatch.setattr(PushLine, "reset", killed_at(1001))
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "other")
+    monkeypatch.setattr(PushLine, "reset", reset)
+    refused = r"other/episodes.jsonl: an unfinished evaluation of something else \(protocol"
+    with pytest.raises(ConfigError, match=refused):
+        run(tmp_path / "other", config=cfg.model_copy(update={"max_steps": 13}))
+    torch = pytest.importorskip("torch")
+    retrained = registry.build("policy", "push-forward")
+    with torch.no_grad():
+        for p in retrained.parameters():
+            p.add_(1.0)
+    checkpoint.save(retrained, tmp_path / "policy")
+    with pytest.raises(ConfigError, match=r"\(policy differ\); delete it to start over, or give another --out"):
+        run(tmp_path / "other")

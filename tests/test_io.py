@@ -102,3 +102,14 @@ def test_staged_dir_publishes_the_whole_folder_or_nothing(tmp_path):
         assert not (tmp_path / "new" / "model").exists()
     assert (tmp_path / "new" / "model" / "weights.txt").read_text() == "new"
     assert sorted(p.name for p in (tmp_path / "new").iterdir()) == ["model"]
+
+
+def test_append_jsonl_ends_a_line_cut_off_by_a_kill_first(tmp_path):
+    from cogrobot.io import append_jsonl, read_jsonl
+
+    path = tmp_path / "log.jsonl"
+    append_jsonl(path, {"step": 1})
+    with open(path, "a") as f:
+        f.write('{"step": 2, "lo')  # the kill
+    append_jsonl(path, {"step": 3}, sync=True)
+    assert read_jsonl(path) == ([{"step": 1}, {"step": 3}], 1)

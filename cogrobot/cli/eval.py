@@ -133,7 +133,9 @@ def eval_cmd(
     threads,
     temporal_ensemble,
 ):
-    """Reset the simulator per seed (seeds x runs), run the policy closed loop, report success rates."""
+    """Reset the simulator per seed (seeds x runs), run the policy closed loop, report success rates.
+
+    A killed evaluation resumes: the same command goes on from OUT/episodes.jsonl (docs/policy.md)."""
     from cogrobot.config import ClosedLoopConfig, apply_sets
     from cogrobot.control.goal_cache import goal_settings
     from cogrobot.control.parallel import default_workers

@@ -312,16 +312,21 @@ def evaluate(
     out_dir: str | Path | None = None,
     progress: bool = True,
     threads: int = 1,
+    done: dict[int, Rollout] | None = None,
+    journal=None,
 ) -> dict:
-    """``cfg.seeds x cfg.runs`` rollouts in this process, one after another; ``eval.json`` etc. into ``out_dir``."""
+    """``cfg.seeds x cfg.runs`` rollouts in this process, one after another; ``eval.json`` etc. into ``out_dir``.
+    ``done``: episodes (by protocol index) a killed evaluation finished, not run again; ``journal``: see
+    :func:`collect`."""
 
     def serial() -> Iterator[tuple[int, Rollout]]:
         with torch_threads(threads):
             controller = make_controller()
             for i, (seed, run) in enumerate(episode_list(cfg)):
-                yield i, rollout(sim, controller, planner, cfg, seed, run, record=i < cfg.animations)
+                if i not in (done or {}):
+                    yield i, rollout(sim, controller, planner, cfg, seed, run, record=i < cfg.animations)
 
-    return collect(serial(), cfg, out_dir, progress)
+    return collect(serial(), cfg, out_dir, progress, done=done, journal=journal)
 
 
 def collect(
@@ -330,19 +335,27 @@ def collect(
     out_dir: str | Path | None = None,
     progress: bool = True,
     desc: str = "rollouts",
+    done: dict[int, Rollout] | None = None,
+    journal=None,
 ) -> dict:
-    """Gather ``(episode index, rollout)`` pairs in any order with a progress bar; summarise in protocol order."""
+    """Gather ``(episode index, rollout)`` pairs in any order with a progress bar; summarise in protocol order.
+    ``done``: episodes finished before (a resumed evaluation's), ``results`` the rest; ``journal``: an
+    :class:`~cogrobot.control.journal.EpisodeJournal` each new episode is appended to as it ends."""
     from tqdm import tqdm
 
     n = cfg.seeds * cfg.runs
     rollouts: list[Rollout | None] = [None] * n
-    done: list[bool] = []
-    with tqdm(total=n, desc=desc, unit="ep", disable=not progress) as bar:
+    for i, r in (done or {}).items():
+        rollouts[i] = r
+    wins = [r.success for r in (done or {}).values()]
+    with tqdm(total=n, initial=len(wins), desc=desc, unit="ep", disable=not progress) as bar:
         for i, r in results:
             rollouts[i] = r
-            done.append(r.success)
+            if journal is not None:
+                journal.append(r)
+            wins.append(r.success)
             bar.update(1)
-            bar.set_postfix(success=f"{np.mean(done):.2f}")
+            bar.set_postfix(success=f"{np.mean(wins):.2f}")
     missing = [i for i, r in enumerate(rollouts) if r is None]
     if missing:
         raise RuntimeError(f"closed-loop evaluation ended without {len(missing)} of its {n} episodes")

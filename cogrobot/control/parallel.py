@@ -146,9 +146,10 @@ def _crashed(task: tuple, cfg: ClosedLoopConfig, why: str) -> Rollout:
 
 
 def run_episodes(
-    spec: EvalSpec, cfg: ClosedLoopConfig, workers: int, registry, *, threads: int = 1
+    spec: EvalSpec, cfg: ClosedLoopConfig, workers: int, registry, *, threads: int = 1, skip=frozenset()
 ) -> Iterator[tuple[int, Rollout]]:
-    """``(episode index, rollout)`` of every episode of ``cfg``, as they finish in ``workers`` processes.
+    """``(episode index, rollout)`` of every episode of ``cfg`` but those indexed in ``skip`` (a resumed
+    evaluation's), as they finish in ``workers`` processes.
 
     ``registry`` is rebuilt in each worker from :func:`registry_recipe`. Raises the first worker's
     start-up error; terminates the workers when the caller stops early, on Ctrl-C or on an error.
@@ -160,7 +161,7 @@ def run_episodes(
     if spec.compile == "auto":  # this process's --compile / COGROBOT_COMPILE, not the fork server's stale one
         spec = replace(spec, compile=runtime.compile_mode())
     ctx = _context()
-    todo = deque((i, seed, run, i < cfg.animations) for i, (seed, run) in enumerate(episode_list(cfg)))
+    todo = deque((i, seed, run, i < cfg.animations) for i, (seed, run) in enumerate(episode_list(cfg)) if i not in skip)
     recipe = registry_recipe(registry)
     pool: dict = {}  # our end of each worker's pipe -> [process, the task it runs or None]
     replacements = workers

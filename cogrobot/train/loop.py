@@ -36,7 +36,7 @@ from torch import nn
 from cogrobot import runtime
 from cogrobot.config.train import TrainConfig
 from cogrobot.core.errors import ConfigError, DataError
-from cogrobot.io import staged_dir, write_json
+from cogrobot.io import append_jsonl, read_jsonl, staged_dir, write_json, write_text
 from cogrobot.rundir import TrainDir
 from cogrobot.train import state as ckpt
 
@@ -239,16 +239,14 @@ class Trainer:
 
     # ------------------------------------------------------------------ writing (rank 0)
     def _jsonl(self, record: dict, path: Path | None = None) -> None:
-        with open(path or self.dir.log_file, "a") as f:
-            f.write(json.dumps(record) + "\n")
+        append_jsonl(path or self.dir.log_file, record)
 
     def _truncate_log(self, step: int) -> None:
         """Drop log records past ``step`` (written after the checkpoint a resume starts from)."""
         for path in (self.dir.log_file, self.dir.val_file):
             if path.is_file():
-                lines = path.read_text().splitlines()
-                keep = [ln for ln in lines if ln.strip() and json.loads(ln).get("step", 0) <= step]
-                path.write_text("".join(ln + "\n" for ln in keep))
+                records, _ = read_jsonl(path)  # a line cut off by the kill is dropped with the rest past step
+                write_text(path, "".join(json.dumps(r) + "\n" for r in records if r.get("step", 0) <= step))
 
     def _export(self, model: nn.Module, ema: EMA | None) -> Path:
         """Write the final weights (EMA when on) as the training's model, atomically (temp folder + exchange)."""
