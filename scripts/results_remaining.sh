@@ -128,11 +128,23 @@ case $1 in
     mkdir -p docs/evals/video
     for f in md json; do cp runs/results15/curves64/$TASK.$f docs/evals/video/curves-$TASK-64clips.$f; done ;;
   issue15-tal-20seeds)  # two-arm-lift's seed-0 near miss (goal-act retrained, session 18: +10.0 [-0.7, +20.7] to DP
-    # on 10 x 10) measured on twice the simulator seeds: DP retrained by session 8's recipe (its model is gone), then
-    # DP and the retrained CogRobot on 20 seeds x 10 runs (seeds 0-9 are the 10 x 10 protocol's own episodes)
+    # on 10 x 10) measured on twice the simulator seeds (seeds 0-9 are the 10 x 10 protocol's own episodes), from a
+    # checkout with no runs/: three lanes at once on 2 cores (the planner and the policy lanes end first, so the
+    # cores stay busy). This one: DP by session 8's recipe, then its row on 20 seeds x 10 runs
     demos two-arm-lift
     STEPS=6000 scripts/results15_policy.sh diffusion-policy two-arm-lift 0
-    scripts/results15_closed_loop.sh two-arm-lift 20 10 dp gact-flow ;;
+    scripts/results15_closed_loop.sh two-arm-lift 20 10 dp ;;
+  issue15-tal-20seeds-planner)  # beside issue15-tal-20seeds: the seed-0 flow planner (the video ablation's flow run)
+    wait_for data/demos/two-arm-lift-mv
+    OVER=conditioner=concat scripts/results15_video.sh two-arm-lift 1 ;;
+  issue15-tal-20seeds-policy)  # beside them: ACT seed 0 and goal-act fine-tuned from it (session 18's recipe), then
+    # the CogRobot row on 20 x 10 once the planner lane's run is scored
+    wait_for data/demos/two-arm-lift-mv
+    STEPS=4500 EXTRA="--set train.export=last" scripts/results15_policy.sh act two-arm-lift 0
+    STEPS=2000 TAG=-ft INIT=$P/two-arm-lift-act-s0/train/policy/model EXTRA="--set train.export=last" \
+      scripts/results15_policy.sh goal-act two-arm-lift 0
+    wait_for runs/results15/video/two-arm-lift/conditioner-concat/seed0/metrics.json
+    scripts/results15_closed_loop.sh two-arm-lift 20 10 gact-flow ;;
   issue15-video-a|issue15-video-b)  # TASK=...; both lanes at once: item 5's video ablation, 3 seeds, as two
     # ablate shards on one --out (a stage both need is made once); the lane that finishes second writes the table
     i=0; [ $1 = issue15-video-b ] && i=1
@@ -144,5 +156,5 @@ case $1 in
     mkdir -p docs/evals/video  # the table to commit (runs/ does not outlive a checkout)
     for f in md json; do cp runs/results15/video/ablation.$f docs/evals/video/ablation-$TASK-3seeds.$f; done ;;
   *) echo "usage: [TASK=two-arm-lift|transfer-cube] $0 issue17-tal|issue17-tc | issue15-tc-s1-a|b | issue15-tc-s1-controls |"\
-       "issue15-sft-oracle-a|b | issue15-video-a|b | issue15-curves | issue15-curves-sft | issue15-tal-20seeds"; exit 2 ;;
+       "issue15-sft-oracle-a|b | issue15-video-a|b | issue15-curves | issue15-curves-sft | issue15-tal-20seeds[-planner|-policy]"; exit 2 ;;
 esac
