@@ -98,7 +98,8 @@ case $1 in
   issue15-curves)  # TASK=...; item 3 for the planner, one lane: text-to-flow, then flow-to-video, scored on the held-out
     # clips every 500 steps (EPE; PSNR from the ground-truth flow) until 4 scores in a row without improvement (at
     # most 9000 steps), the best weights kept; the video ablation's prepared clips and autoencoder are reused (its
-    # --out is this run's output_dir). Then goal-act with goals from it, the row gact-curves.
+    # --out is this run's output_dir). Then goal-act with goals from it, the row gact-curves; that policy is
+    # issue15-sft-oracle-b's (from a checkout without it, run that lane beside this one, TASK the same).
     demos $TASK
     MUJOCO_GL=egl HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 run \
       --config configs/$TASK.yaml --set output_dir=runs/results15/video --run-dir runs/results15/curves/$TASK \
