@@ -12,7 +12,8 @@
 #   INIT without GOALS needs one (e.g. TAG=-realft: the real-goal run continued on real goals, the control
 #   for the planner-goal fine-tune). STEPS: the step budget (default 30000: until the early stop).
 #   EXTRA: more arguments for `cogrobot train policy`, e.g. EXTRA="--set policy.goal_augment=0.5".
-#   One torch thread, niced; rerun the same command to resume.
+#   One torch thread, niced; rerun the same command to resume. Its held-out curve is copied to
+#   docs/evals/curves/policy-RUN.{md,json} (scripts/keep_curves.sh).
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 p=$1; t=${2:-transfer-cube}; seed=${3:-0}
@@ -48,8 +49,9 @@ sum=$dir/train/policy/summary.json
 resume=""; ls $dir/train/policy/checkpoints/*/ >/dev/null 2>&1 && resume=--resume
 [ -n "$INIT" ] && [ -z "$resume" ] && extra+=(--init-from $INIT)
 mkdir -p runs/logs
-exec /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 train policy --episodes $eps --run-dir $dir \
+/usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 train policy --episodes $eps --run-dir $dir \
   --policy $pol $resume --steps ${STEPS:-30000} --set seed=$seed "${extra[@]}" \
   "${head[@]}" --set train.per_task.policy.batch_size=16 \
   --set policy.val_fraction=0.1 --set train.eval_every=500 --set train.patience=6 --set train.checkpoint_every=500 $EXTRA \
-  >> runs/logs/policy-$(basename $dir).log 2>&1
+  >> runs/logs/policy-$(basename $dir).log 2>&1 || exit $?
+scripts/keep_curves.sh $dir policy-$(basename $dir)  # its held-out curve, to commit

@@ -8,6 +8,7 @@ cd "$(dirname "$0")/.."
 export MUJOCO_GL=egl HF_HUB_OFFLINE=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 t=$1; seeds=${2:-1}; shift; shift
 mkdir -p runs/logs
-exec /usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 ablate configs/$t.yaml \
+/usr/bin/time -v nice -n 10 .venv/bin/cogrobot --threads 1 ablate configs/$t.yaml \
   --over ${OVER:-conditioner=none,concat} --seeds $seeds --out runs/results15/video "$@" \
-  >> runs/logs/video-$t${LOG_SUFFIX:-}.log 2>&1
+  >> runs/logs/video-$t${LOG_SUFFIX:-}.log 2>&1 || exit $?
+scripts/keep_curves.sh runs/results15/video/$t video-$t  # the trainings that scored held-out data, to commit

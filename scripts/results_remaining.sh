@@ -106,6 +106,7 @@ case $1 in
       --set train.steps=9000 --set train.eval_every=500 --set train.patience=4 --set train.per_task.autoencoder.steps=800 \
       --set train.per_task.autoencoder.eval_every=0 --set train.per_task.autoencoder.patience=0 \
       >> runs/logs/curves-$TASK.log 2>&1
+    scripts/keep_curves.sh runs/results15/curves/$TASK curves-$TASK
     wait_for $P/$TASK-goal-act-s0-ft/train/policy/summary.json
     scripts/results15_closed_loop.sh $TASK 10 10 gact-curves ;;
   issue15-curves-sft)  # TASK=...; item 3's SFT twin of issue15-curves: conditioner none, the same budget, held-out
@@ -119,6 +120,7 @@ case $1 in
       --set train.steps=9000 --set train.eval_every=500 --set train.patience=4 --set train.per_task.autoencoder.steps=800 \
       --set train.per_task.autoencoder.eval_every=0 --set train.per_task.autoencoder.patience=0 \
       >> runs/logs/curves-$TASK-sft.log 2>&1
+    scripts/keep_curves.sh runs/results15/curves/$TASK-sft curves-$TASK-sft
     wait_for runs/results15/curves/$TASK/metrics.json  # the flow route of issue15-curves, scored
     pair=runs/results15/curves-pair/$TASK
     mkdir -p $pair/conditioner-concat $pair/conditioner-none
