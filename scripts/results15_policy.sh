@@ -45,7 +45,7 @@ esac
 # last step would only rewrite its summary (and the cost it records)
 sum=$dir/train/policy/summary.json
 [ -f $sum ] && .venv/bin/python -c "import json,sys; s=json.load(open('$sum')); sys.exit(0 if s['steps'] >= ${STEPS:-30000} or (s.get('validation') or {}).get('stopped') else 1)" \
-  && { echo "$dir: trained (summary.json)"; exit 0; }
+  && { echo "$dir: trained (summary.json)"; scripts/keep_curves.sh $dir policy-$(basename $dir); exit 0; }
 resume=""; ls $dir/train/policy/checkpoints/*/ >/dev/null 2>&1 && resume=--resume
 [ -n "$INIT" ] && [ -z "$resume" ] && extra+=(--init-from $INIT)
 mkdir -p runs/logs

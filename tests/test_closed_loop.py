@@ -470,3 +470,67 @@ def test_a_killed_evaluation_resumes_from_its_journal_with_the_uninterrupted_res
     checkpoint.save(retrained, tmp_path / "policy")
     with pytest.raises(ConfigError, match=r"\(policy differ\); delete it to start over, or give another --out"):
         run(tmp_path / "other")
+
+
+def test_an_evaluation_journal_survives_its_own_output_a_failed_start_and_refuses_other_code(tmp_path, monkeypatch):
+    """The journal's identity hashes only the files a model is loaded from, so the default output inside a model
+    folder (POLICY/eval/...) does not change it; a journal with no episode yet (a start-up that failed, a kill while
+    its first line was written) is started again; one written by other code is refused; a crashed worker's episode
+    is not journalled (a resume runs it again)."""
+    from closed_loop_plugins import PushLine
+
+    from cogrobot import checkpoint
+    from cogrobot.control.closed_loop import Rollout
+    from cogrobot.control.journal import EpisodeJournal, identity
+    from cogrobot.control.trained import evaluate_trained
+    from cogrobot.core.errors import ConfigError
+    from cogrobot.io import read_jsonl
+
+    registry = _registry()
+    checkpoint.save(registry.build("policy", "push-forward"), tmp_path / "policy")
+    cfg = ClosedLoopConfig(seeds=2, runs=2, max_steps=12, animations=0, first_env_seed=0)
+
+    def run(out=None):  # out None: the default, inside the model folder
+        return evaluate_trained(registry, "push-line", {}, tmp_path / "policy", None, cfg, out, progress=False)
+
+    reset = PushLine.reset
+
+    def fake(self, seed):
+        if seed == 1000:
+            raise KeyboardInterrupt
+        return reset(self, seed)
+
+    monkeypatch.setattr(PushLine, "reset", fake)
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    journals = list((tmp_path / "policy").rglob("episodes.jsonl"))
+    assert len(journals) == 1 and len(read_jsonl(journals[0])[0]) == 3, "the identity and two episodes"
+    monkeypatch.setattr(PushLine, "reset", reset)
+    summary, out = run()
+    assert summary["episodes"] == 4 and not journals[0].exists(), "resumed, not refused for its own output"
+    whole = summary["episodes_detail"]
+
+    # a journal that holds only its first line, or a cut-off one: started again, whatever it says
+    for text in ('{"journal": 1, "spec": {"sim_name": "elsewhere"}}\n', '{"journal": 1, "sp'):
+        (out / "episodes.jsonl").write_text(text)
+        assert run(out)[0]["episodes_detail"] == whole
+    # other code: refused by name (the identity's commit, what environment() records)
+    import cogrobot.rundir
+
+    environment = cogrobot.rundir.environment
+    monkeypatch.setattr(cogrobot.rundir, "environment", lambda: {**environment(), "git_commit": "1" * 40})
+    ident = identity(*_journal_spec(tmp_path / "policy", cfg))
+    assert ident["commit"] == "1" * 40, "the commit environment() records"
+    journal = EpisodeJournal(tmp_path / "code", {**ident, "commit": "0" * 40})
+    journal.resume(cfg)
+    journal.append(Rollout(0, 0, 0, success=True, steps=3, reason="success"))
+    journal.append(Rollout(0, 1, 1, reason="WorkerCrashed: killed by signal 9"))
+    assert len(read_jsonl(journal.path)[0]) == 2, "the crashed one is not journalled"
+    with pytest.raises(ConfigError, match=r"code/episodes.jsonl: an unfinished evaluation of something else \(commit"):
+        EpisodeJournal(tmp_path / "code", ident).resume(cfg)
+
+
+def _journal_spec(policy, cfg):
+    from cogrobot.control.closed_loop import EvalSpec
+
+    return EvalSpec("push-line", {}, str(policy), None), cfg

@@ -314,9 +314,10 @@ def evaluate(
     threads: int = 1,
     done: dict[int, Rollout] | None = None,
     journal=None,
+    extra: dict | None = None,
 ) -> dict:
     """``cfg.seeds x cfg.runs`` rollouts in this process, one after another; ``eval.json`` etc. into ``out_dir``.
-    ``done``: episodes (by protocol index) a killed evaluation finished, not run again; ``journal``: see
+    ``done``: episodes (by protocol index) a killed evaluation finished, not run again; ``journal``, ``extra``: see
     :func:`collect`."""
 
     def serial() -> Iterator[tuple[int, Rollout]]:
@@ -326,7 +327,7 @@ def evaluate(
                 if i not in (done or {}):
                     yield i, rollout(sim, controller, planner, cfg, seed, run, record=i < cfg.animations)
 
-    return collect(serial(), cfg, out_dir, progress, done=done, journal=journal)
+    return collect(serial(), cfg, out_dir, progress, done=done, journal=journal, extra=extra)
 
 
 def collect(
@@ -337,10 +338,12 @@ def collect(
     desc: str = "rollouts",
     done: dict[int, Rollout] | None = None,
     journal=None,
+    extra: dict | None = None,
 ) -> dict:
     """Gather ``(episode index, rollout)`` pairs in any order with a progress bar; summarise in protocol order.
     ``done``: episodes finished before (a resumed evaluation's), ``results`` the rest; ``journal``: an
-    :class:`~cogrobot.control.journal.EpisodeJournal` each new episode is appended to as it ends."""
+    :class:`~cogrobot.control.journal.EpisodeJournal` each new episode is appended to as it ends; ``extra``: more
+    fields for the summary (what was evaluated), in eval.json from its one write."""
     from tqdm import tqdm
 
     n = cfg.seeds * cfg.runs
@@ -359,7 +362,7 @@ def collect(
     missing = [i for i, r in enumerate(rollouts) if r is None]
     if missing:
         raise RuntimeError(f"closed-loop evaluation ended without {len(missing)} of its {n} episodes")
-    summary = summarize_rollouts(rollouts, cfg)
+    summary = summarize_rollouts(rollouts, cfg) | (extra or {})
     if out_dir is not None:
         write_outputs(Path(out_dir), rollouts[: cfg.animations], summary)
     return summary

@@ -43,6 +43,8 @@ from cogrobot.control.closed_loop import EvalSpec, Rollout, episode_list, rollou
 #: What the fork server imports once, so that each worker forked from it starts with them loaded
 #: (not mujoco or robosuite: importing mujoco picks its GL backend from MUJOCO_GL, which the simulators set).
 PRELOAD = ["cogrobot.control.parallel", "cogrobot.registry", "diffusers"]
+#: How the reason of an episode whose worker crashed begins (not a function of its seed: a resume runs it again).
+CRASHED = "WorkerCrashed"
 
 
 def _context():
@@ -142,7 +144,7 @@ def _how(exitcode: int | None) -> str:
 
 def _crashed(task: tuple, cfg: ClosedLoopConfig, why: str) -> Rollout:
     _, seed, run, _ = task
-    return Rollout(seed, run, cfg.first_env_seed + 1000 * seed + run, reason=f"WorkerCrashed: {why}")
+    return Rollout(seed, run, cfg.first_env_seed + 1000 * seed + run, reason=f"{CRASHED}: {why}")
 
 
 def run_episodes(
@@ -226,4 +228,4 @@ def run_episodes(
                 proc.join()
 
 
-__all__ = ["PRELOAD", "default_workers", "registry_recipe", "run_episodes", "start_server"]
+__all__ = ["CRASHED", "PRELOAD", "default_workers", "registry_recipe", "run_episodes", "start_server"]

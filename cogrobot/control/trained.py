@@ -11,7 +11,6 @@ from cogrobot.config.evaluation import ClosedLoopConfig
 from cogrobot.control.closed_loop import EvalSpec, collect, evaluate
 from cogrobot.control.journal import EpisodeJournal, identity
 from cogrobot.control.parallel import run_episodes, start_server
-from cogrobot.io import write_json
 
 
 def evaluate_trained(
@@ -60,29 +59,29 @@ def evaluate_trained(
     task = getattr(registry.get("simulator", sim_name).parse_config(sim_params), "task", "default")
     label, kind = spec.planner_label(policy.uses_goal), policy.name
     out = Path(out) if out else RunDir(policy_path).eval_dir(f"{sim_name}-{task}-{label}")
-    journal = EpisodeJournal(out, identity(spec, cfg))
+    extra = dict(policy=str(policy_path), planner=label, policy_type=kind, simulator=sim_name, task=task)
+    extra.update(workers=workers, replan_every=cfg.replan_every, goal_frame=cfg.goal_frame, max_steps=cfg.max_steps)
+    extra.update(temporal_ensemble=ensemble, compile=spec.compile, static_px=static_px)
+    journal = EpisodeJournal(out, identity(spec, cfg, threads))
     done = journal.resume(cfg)  # a killed evaluation of the same models and settings goes on where it stopped
     if done and progress:
         print(f"resuming: {len(done)} of {cfg.seeds * cfg.runs} episodes from {journal.path}", file=sys.stderr)
     if workers > 1:
         del policy  # each worker loads its own
         results = run_episodes(spec, cfg, workers, registry, threads=threads, skip=frozenset(done))
-        summary = collect(results, cfg, out, progress, desc=f"rollouts ({workers} workers)", done=done, journal=journal)
+        summary = collect(
+            results, cfg, out, progress, desc=f"rollouts ({workers} workers)", done=done, journal=journal, extra=extra
+        )
     else:
         with runtime.compiling(spec.compile):
             sim, make_controller, plan = spec.build(registry, policy)
             try:
                 summary = evaluate(
-                    sim, make_controller, plan, cfg, out, progress, threads=threads, done=done, journal=journal
-                )
+                    sim, make_controller, plan, cfg, out, progress, threads=threads, done=done, journal=journal,
+                    extra=extra,
+                )  # fmt: skip
             finally:
                 sim.close()
-    summary.update(
-        policy=str(policy_path), planner=label, policy_type=kind, simulator=sim_name, task=task, workers=workers
-    )
-    summary.update(replan_every=cfg.replan_every, goal_frame=cfg.goal_frame, max_steps=cfg.max_steps)
-    summary.update(temporal_ensemble=ensemble, compile=spec.compile, static_px=static_px)
-    write_json(out / "eval.json", summary)
     journal.remove()  # eval.json holds every episode now
     return summary, out
 
